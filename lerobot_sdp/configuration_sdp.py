@@ -1,0 +1,118 @@
+"""Configuration of the Spiking Diffusion Policy (SDP), registered with LeRobot as ``"sdp"``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import NormalizationMode
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+THRESHOLD_MODES = ("lcmt", "fixed")
+
+
+@PreTrainedConfig.register_subclass("sdp")
+@dataclass
+class SpikingDiffusionConfig(DiffusionConfig):
+    """Configuration for :class:`~lerobot_sdp.modeling_sdp.SpikingDiffusionPolicy`.
+
+    Every field of LeRobot's :class:`DiffusionConfig` keeps its meaning (observation
+    encoders, noise scheduler, optimizer, ...); only the U-Net denoiser is spiking. The
+    defaults are the paper's Push-T low-dimensional recipe (Chi et al.'s UNet low-dim
+    setting): ``n_obs_steps=2, horizon=16, n_action_steps=8, down_dims=(256, 512, 1024),
+    kernel_size=5, n_groups=8, diffusion_step_embed_dim=256``, DDPM with 100 train steps,
+    ``squaredcos_cap_v2``, epsilon prediction and clipped samples. Two defaults differ from
+    ``DiffusionConfig`` so that nothing needs the network or leaves inputs unscaled:
+
+    * ``normalization_mapping`` also maps ``"ENV"`` to MIN_MAX, so
+      ``observation.environment_state`` (Push-T keypoints in pixels) reaches the network in
+      [-1, 1], as in Chi et al. An ANN baseline should pass the same mapping.
+    * ``pretrained_backbone_weights=None``: no ImageNet download for image inputs.
+
+    SDP fields:
+        snn_timesteps: T_S, SNN timesteps per denoiser call (paper: 4; Table III ablates 1-8).
+        lif_tau: membrane decay factor tau of Eq. 4, in [0, 1].
+        threshold_mode: ``"lcmt"`` (learnable channel-wise thresholds, Eq. 9-11) or
+            ``"fixed"`` (one constant threshold, the SDDPM-style baseline of Table II).
+        threshold_init: initial LCMT threshold theta_c, in (-1, 1) since theta = m / sqrt(1 + m^2);
+            for ``"fixed"`` the constant threshold (> 0).
+        threshold_offset: added to the fixed threshold (Table II sweeps -0.003 ... +0.003);
+            must be 0 with ``"lcmt"``.
+        surrogate_window: width w of the rectangular surrogate of Eq. 7
+            (dS/dx = 1 for 0 <= x <= w); the paper's w is 0.5.
+    """
+
+    # Chi et al.'s Push-T low-dim recipe.
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    drop_n_last_frames: int = 7  # horizon - n_action_steps - n_obs_steps + 1
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 256
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+    pretrained_backbone_weights: str | None = None
+
+    # Spiking U-Net.
+    snn_timesteps: int = 4
+    lif_tau: float = 0.25
+    threshold_mode: str = "lcmt"
+    threshold_init: float = 0.5
+    threshold_offset: float = 0.0
+    surrogate_window: float = 0.5
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not isinstance(self.snn_timesteps, int) or self.snn_timesteps < 1:
+            raise ValueError(f"`snn_timesteps` must be an integer >= 1, got {self.snn_timesteps!r}.")
+        if not 0.0 <= self.lif_tau <= 1.0:
+            raise ValueError(f"`lif_tau` must lie in [0, 1], got {self.lif_tau}.")
+        if self.threshold_mode not in THRESHOLD_MODES:
+            raise ValueError(f"`threshold_mode` must be one of {THRESHOLD_MODES}, got {self.threshold_mode!r}.")
+        if self.threshold_mode == "lcmt":
+            if not -1.0 < self.threshold_init < 1.0:
+                raise ValueError(
+                    f"`threshold_init` must lie in (-1, 1) with threshold_mode='lcmt' "
+                    f"(theta = m / sqrt(1 + m^2)), got {self.threshold_init}."
+                )
+            if self.threshold_offset != 0.0:
+                raise ValueError("`threshold_offset` applies to threshold_mode='fixed' only; set it to 0.")
+        elif self.threshold_init + self.threshold_offset <= 0.0:
+            raise ValueError(
+                "`threshold_init` + `threshold_offset` must be > 0 with threshold_mode='fixed', "
+                f"got {self.threshold_init} + {self.threshold_offset}."
+            )
+        if not self.surrogate_window > 0.0:
+            raise ValueError(f"`surrogate_window` must be > 0, got {self.surrogate_window}.")
+        for dim in self.down_dims:
+            if dim % self.n_groups != 0:
+                raise ValueError(
+                    f"every entry of `down_dims` must be divisible by `n_groups`={self.n_groups} "
+                    f"(GroupNorm), got down_dims={tuple(self.down_dims)}."
+                )
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                f"`n_action_steps` must be <= horizon - n_obs_steps + 1 = {self.horizon - self.n_obs_steps + 1}, "
+                f"got {self.n_action_steps}."
+            )
+
+    def validate_features(self) -> None:
+        if self.robot_state_feature is None:
+            present = sorted(self.input_features or {})
+            raise ValueError(f"SDP needs the input feature `{OBS_STATE}`; the inputs are {present}.")
+        if not self.image_features and self.env_state_feature is None:
+            present = sorted(self.input_features or {})
+            raise ValueError(
+                f"SDP needs at least one image feature (`observation.image*`) or `{OBS_ENV_STATE}`; "
+                f"the inputs are {present}."
+            )
+        super().validate_features()

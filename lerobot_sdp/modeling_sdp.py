@@ -1,0 +1,125 @@
+"""SDP as a LeRobot policy: LeRobot's Diffusion Policy with the spiking U-Net as its denoiser.
+
+Everything but the denoiser is LeRobot's ``DiffusionPolicy``: observation encoders, DDPM /
+DDIM noise scheduler, loss, sampling loop, observation and action queues. What SDP adds:
+
+* ``diffusion.unet`` is a :class:`~lerobot_sdp.spiking_unet.SpikingConditionalUnet1d`;
+* ``forward`` also returns spiking diagnostics (mean firing rate; min/mean/max LIF
+  threshold), which ``lerobot-train`` logs next to the loss;
+* observations with NaN or inf, and non-finite generated actions, raise instead of
+  reaching a robot;
+* ``from_pretrained`` refuses checkpoints that are not ``"sdp"`` or whose weights do not
+  fit the configured architecture, naming the missing and unexpected keys (LeRobot's own
+  loader is ``strict=False`` and would run half-loaded).
+"""
+
+from __future__ import annotations
+
+import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.utils.constants import ACTION
+from lerobot.utils.device_utils import resolve_safetensors_device
+from safetensors.torch import load_model as load_model_as_safetensor
+from torch import Tensor
+
+from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
+from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
+
+
+class SpikingDiffusionPolicy(DiffusionPolicy):
+    """Spiking Diffusion Policy (Hou et al.): Diffusion Policy with a spiking LIF/LCMT U-Net.
+
+    Use it as any LeRobot policy (``lerobot-train --policy.type=sdp``,
+    ``lerobot-eval --policy.path=...``, ``SpikingDiffusionPolicy.from_pretrained(...)``).
+    ``select_action`` behaves exactly as ``DiffusionPolicy.select_action`` (see its
+    docstring for the observation/action timing table); each denoising step runs the
+    spiking U-Net for ``config.snn_timesteps`` SNN timesteps.
+    """
+
+    config_class = SpikingDiffusionConfig
+    name = "sdp"
+
+    def __init__(self, config: SpikingDiffusionConfig, **kwargs):
+        if not isinstance(config, SpikingDiffusionConfig):
+            raise ValueError(
+                f"SpikingDiffusionPolicy needs a config of type 'sdp', got type "
+                f"{getattr(config, 'type', type(config).__name__)!r} ({type(config).__name__})."
+            )
+        super().__init__(config, **kwargs)
+        # DiffusionModel built the ANN U-Net; read its FiLM input size (step embedding +
+        # observation features, as LeRobot computed them) and put the spiking U-Net in its place.
+        ann_unet = getattr(self.diffusion.unet, "_orig_mod", self.diffusion.unet)
+        cond_dim = ann_unet.down_modules[0][0].cond_encoder[-1].in_features
+        unet = SpikingConditionalUnet1d(config, global_cond_dim=cond_dim - config.diffusion_step_embed_dim)
+        if config.compile_model:
+            unet = torch.compile(unet, mode=config.compile_mode)
+        self.diffusion.unet = unet
+
+    @property
+    def spiking_unet(self) -> SpikingConditionalUnet1d:
+        return getattr(self.diffusion.unet, "_orig_mod", self.diffusion.unet)
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """Training/validation loss, plus spiking diagnostics for ``lerobot-train``'s log."""
+        loss, _ = super().forward(batch)
+        return loss, self.spiking_diagnostics()
+
+    @torch.no_grad()
+    def spiking_diagnostics(self) -> dict[str, float]:
+        """Mean firing rate of the last training forward and the LIF threshold range."""
+        lifs = [lif for _, lif in self.spiking_unet.lif_nodes()]
+        thresholds = torch.cat([lif.threshold for lif in lifs])
+        stats = torch.stack([thresholds.min(), thresholds.mean(), thresholds.max()])
+        rates = [lif.firing_rate for lif in lifs if lif.firing_rate is not None]
+        if rates:
+            stats = torch.cat([stats, torch.stack(rates).mean().view(1)])
+        values = stats.tolist()
+        out = {"threshold_min": values[0], "threshold_mean": values[1], "threshold_max": values[2]}
+        if rates:
+            out["firing_rate"] = values[3]
+        return out
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        _check_finite(batch, "observation")
+        actions = super().predict_action_chunk(batch, noise=noise)
+        if not torch.isfinite(actions).all():
+            raise FloatingPointError(
+                "SDP generated a non-finite action chunk (NaN or inf); refusing to return it. "
+                "Check the checkpoint weights and the normalization statistics."
+            )
+        return actions
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        # Checked on every call, not only when a new chunk is generated, so a bad sensor
+        # reading fails at once instead of being queued for a later step.
+        _check_finite(batch, "observation")
+        return super().select_action(batch, noise=noise)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        try:
+            missing, unexpected = load_model_as_safetensor(
+                model, model_file, strict=False, device=resolve_safetensors_device(map_location)
+            )
+        except RuntimeError as e:  # shape mismatches
+            raise ValueError(f"weights in {model_file} do not fit the configured SDP architecture: {e}") from e
+        if missing or unexpected:
+            raise ValueError(
+                f"weights in {model_file} do not fit the configured SDP architecture.\n"
+                f"  missing keys ({len(missing)}): {sorted(missing)[:20]}\n"
+                f"  unexpected keys ({len(unexpected)}): {sorted(unexpected)[:20]}"
+            )
+        return model
+
+
+def _check_finite(batch: dict[str, Tensor], what: str) -> None:
+    for key, value in batch.items():
+        if key == ACTION or not isinstance(value, Tensor) or not value.is_floating_point():
+            continue
+        if not torch.isfinite(value).all():
+            bad = (~torch.isfinite(value)).nonzero()[0].tolist()
+            raise ValueError(
+                f"{what} `{key}` contains NaN or inf (first at index {bad}); refusing to generate an action."
+            )

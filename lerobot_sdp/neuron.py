@@ -1,0 +1,205 @@
+"""Multi-step LIF neuron with learnable channel-wise membrane thresholds (LCMT).
+
+The neuron follows the paper's Sec. III-C, one small named step each:
+
+    charge  u[t] = tau * v[t-1] + x[t]                        (Eq. 4)
+    fire    s[t] = H(u[t] - theta_c)                           (Eq. 5)
+    reset   v[t] = u[t] * (1 - s[t])      (hard reset to 0, the (1 - s[t-1]) factor of Eq. 4)
+
+with v[-1] = 0, so membrane state never outlives one forward call.
+
+Gradients (Eq. 6-11):
+
+* the Heaviside step H uses the rectangular surrogate of Eq. 7:
+  dS/dx = 1 for 0 <= x <= window (0.5 in the paper), else 0, with x = u - theta;
+* theta_c = m_c / sqrt(1 + m_c^2) (Eq. 9), so theta stays in (-1, 1);
+* dL/dm_c = sum_t dL/ds * dS/dtheta * dtheta/dm (Eq. 11) with
+  dtheta/dm = 1 / ((1 + m^2) sqrt(1 + m^2)) (Eq. 10). Since x = u - theta,
+  ds/dtheta = -dS/dx: autograd keeps the minus sign that Eq. 11 leaves out.
+
+Two implementations of the same maths live here:
+
+* :func:`lif_multistep_reference`: the plain per-step form, one autograd node per
+  charge/fire/reset, with :class:`RectangularSurrogateSpike` for H. It is the
+  specification and is what the tests compare against.
+* :class:`FusedLIFFunction`: one autograd node for the whole T_S loop. Forward runs the
+  loop without building a graph; backward runs backpropagation through time by hand.
+  Same gradients (checked by the tests), a fraction of the Python and autograd work.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+class RectangularSurrogateSpike(torch.autograd.Function):
+    """Heaviside spike H(x) with the rectangular surrogate gradient of Eq. 7.
+
+    forward:  s = 1[x >= 0]
+    backward: ds/dx = 1 for 0 <= x <= window, else 0
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, window: float) -> Tensor:
+        ctx.save_for_backward(x)
+        ctx.window = window
+        return (x >= 0).to(x.dtype)
+
+    @staticmethod
+    def backward(ctx, grad_spike: Tensor):
+        (x,) = ctx.saved_tensors
+        return grad_spike * surrogate_window(x, ctx.window), None
+
+
+def surrogate_window(x: Tensor, window: float) -> Tensor:
+    """Eq. 7: 1 where 0 <= x <= window, else 0 (same dtype as x)."""
+    return ((x >= 0) & (x <= window)).to(x.dtype)
+
+
+def threshold_from_m(m: Tensor) -> Tensor:
+    """Eq. 9: theta = m / sqrt(1 + m^2), which maps R onto (-1, 1)."""
+    return m * torch.rsqrt(1 + m * m)
+
+
+def m_from_threshold(theta: float) -> float:
+    """Inverse of Eq. 9, for initialising m so that theta starts at a chosen value."""
+    if not -1.0 < theta < 1.0:
+        raise ValueError(f"an LCMT threshold must lie in (-1, 1), got {theta}")
+    return theta / math.sqrt(1.0 - theta * theta)
+
+
+def _channel_view(theta: Tensor, ndim: int) -> Tensor:
+    """Shape a (C,) threshold to broadcast over (T, N, C, L, ...)."""
+    return theta.view(1, 1, -1, *([1] * (ndim - 3)))
+
+
+def lif_multistep_reference(x_seq: Tensor, theta: Tensor, tau: float, window: float) -> Tensor:
+    """Plain multi-step LIF: x_seq (T, N, C, ...) float currents -> (T, N, C, ...) spikes."""
+    theta = _channel_view(theta, x_seq.ndim)[0]
+    v = torch.zeros_like(x_seq[0])
+    spikes = []
+    for x in x_seq:
+        u = tau * v + x  # charge
+        s = RectangularSurrogateSpike.apply(u - theta, window)  # fire
+        v = u * (1 - s)  # reset
+        spikes.append(s)
+    return torch.stack(spikes)
+
+
+class FusedLIFFunction(torch.autograd.Function):
+    """The multi-step LIF as a single autograd node, with hand-written BPTT.
+
+    Backward, with v[t] = u[t] (1 - s[t]) and u[t+1] = tau v[t] + x[t+1]:
+
+        dL/dv[t] = tau * dL/du[t+1]
+        dL/ds[t] = grad_out[t] - u[t] * dL/dv[t]          (through the reset, like autograd)
+        dL/du[t] = dL/ds[t] * S'[t] + (1 - s[t]) * dL/dv[t]
+        dL/dx[t] = dL/du[t];  dL/dtheta_c = -sum_{t, n, l} dL/ds[t] * S'[t]
+    """
+
+    @staticmethod
+    def forward(ctx, x_seq: Tensor, theta: Tensor, tau: float, window: float) -> Tensor:
+        theta_b = _channel_view(theta, x_seq.ndim)[0]
+        u_seq = torch.empty_like(x_seq)
+        s_seq = torch.empty_like(x_seq)
+        v = None
+        for t in range(x_seq.shape[0]):
+            u = x_seq[t] if v is None else torch.add(x_seq[t], v, alpha=tau)
+            s = u >= theta_b
+            u_seq[t] = u
+            s_seq[t] = s
+            v = u.masked_fill(s, 0.0)
+        ctx.save_for_backward(u_seq, s_seq, theta)
+        ctx.tau, ctx.window = tau, window
+        return s_seq
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        u_seq, s_seq, theta = ctx.saved_tensors
+        tau, window = ctx.tau, ctx.window
+        theta_b = _channel_view(theta, u_seq.ndim)
+        surrogate = surrogate_window(u_seq - theta_b, window)
+        grad_x = torch.empty_like(u_seq)
+        grad_s_total = torch.empty_like(u_seq)
+        grad_v = None
+        for t in range(u_seq.shape[0] - 1, -1, -1):
+            if grad_v is None:
+                grad_s = grad_out[t]
+                grad_u = grad_s * surrogate[t]
+            else:
+                grad_s = grad_out[t] - u_seq[t] * grad_v
+                grad_u = grad_s * surrogate[t] + (1 - s_seq[t]) * grad_v
+            grad_s_total[t] = grad_s
+            grad_x[t] = grad_u
+            grad_v = tau * grad_u
+        grad_theta = None
+        if ctx.needs_input_grad[1]:
+            reduce_dims = [d for d in range(u_seq.ndim) if d != 2]
+            grad_theta = -(grad_s_total * surrogate).sum(dim=reduce_dims)
+        return grad_x, grad_theta, None, None
+
+
+class LIFNode(nn.Module):
+    """Multi-step LIF neuron over (T_S, N, C, L) input currents, giving binary spikes.
+
+    Args:
+        channels: number of channels C; LCMT learns one threshold per channel.
+        tau: membrane decay factor of Eq. 4 (the paper's tau; 0.25 by default).
+        threshold_mode: ``"lcmt"`` learns theta_c = m_c / sqrt(1 + m_c^2) per channel
+            (Eq. 9-11); ``"fixed"`` uses the constant ``threshold_init + threshold_offset``
+            for every channel, the SDDPM-style baseline of the paper's Table II.
+        threshold_init: initial (lcmt) or constant (fixed) threshold.
+        threshold_offset: added to the fixed threshold (Table II's +/-0.001 ... 0.003).
+        surrogate_window: width of the rectangular surrogate window of Eq. 7.
+        fused: use :class:`FusedLIFFunction` (default) rather than the plain reference loop.
+    """
+
+    def __init__(
+        self,
+        channels: int,
+        tau: float = 0.25,
+        threshold_mode: str = "lcmt",
+        threshold_init: float = 0.5,
+        threshold_offset: float = 0.0,
+        surrogate_window: float = 0.5,
+        fused: bool = True,
+    ):
+        super().__init__()
+        if threshold_mode not in ("lcmt", "fixed"):
+            raise ValueError(f"threshold_mode must be 'lcmt' or 'fixed', got {threshold_mode!r}")
+        self.channels = channels
+        self.tau = float(tau)
+        self.threshold_mode = threshold_mode
+        self.surrogate_window = float(surrogate_window)
+        self.fused = fused
+        self.firing_rate: Tensor | None = None  # mean spike rate of the last training forward
+        if threshold_mode == "lcmt":
+            self.m = nn.Parameter(torch.full((channels,), m_from_threshold(threshold_init)))
+        else:
+            self.register_buffer(
+                "fixed_threshold", torch.full((channels,), float(threshold_init + threshold_offset))
+            )
+
+    @property
+    def threshold(self) -> Tensor:
+        """Per-channel threshold theta_c, shape (C,)."""
+        if self.threshold_mode == "lcmt":
+            return threshold_from_m(self.m)
+        return self.fixed_threshold
+
+    def forward(self, x_seq: Tensor) -> Tensor:
+        if x_seq.shape[2] != self.channels:
+            raise ValueError(f"LIFNode expects {self.channels} channels on dim 2, got shape {tuple(x_seq.shape)}")
+        if self.fused:
+            spikes = FusedLIFFunction.apply(x_seq, self.threshold, self.tau, self.surrogate_window)
+        else:
+            spikes = lif_multistep_reference(x_seq, self.threshold, self.tau, self.surrogate_window)
+        if self.training:  # for the training log; inference skips the extra reduction
+            self.firing_rate = spikes.detach().mean()
+        return spikes
+
+    def extra_repr(self) -> str:
+        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}"

@@ -1,0 +1,208 @@
+"""The spiking 1-D conditional U-Net of SDP (the paper's Fig. 2), Chi et al.'s U-Net made spiking.
+
+    noisy action (B, H, A) ──► TemporalEncodingBlock ──► spikes (T_S, B, C0, H)
+        ──► [ResBlock, ResBlock, Downsample] per level ──► mid ResBlocks
+        ──► [cat skip, ResBlock, ResBlock, Upsample] per level ──► ConvNormLIF
+        ──► TemporalDecodingBlock ──► noise estimate (B, H, A)
+
+Every tensor passed between blocks, skip connections included, is binary {0, 1} of shape
+(T_S, B, C, L). Inside a block, T_S is folded into the batch for the convs, GroupNorms and
+FiLM; only the LIF membrane update walks over T_S. The diffusion-step + observation
+condition is float: it is embedded once per call and broadcast over T_S.
+
+Residuals follow the paper's Fig. 3(c): the sum is taken on float conv outputs before the
+LIF node, never on two spike tensors (Fig. 3(b), which would give ternary values).
+"""
+
+from __future__ import annotations
+
+import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
+from torch import Tensor, nn
+
+from lerobot_sdp.neuron import LIFNode
+
+
+def fold_time(x: Tensor) -> Tensor:
+    """(T, B, ...) -> (T * B, ...)."""
+    return x.flatten(0, 1)
+
+
+def unfold_time(x: Tensor, t: int) -> Tensor:
+    """(T * B, ...) -> (T, B, ...)."""
+    return x.view(t, -1, *x.shape[1:])
+
+
+def make_lif(channels: int, config) -> LIFNode:
+    return LIFNode(
+        channels,
+        tau=config.lif_tau,
+        threshold_mode=config.threshold_mode,
+        threshold_init=config.threshold_init,
+        threshold_offset=config.threshold_offset,
+        surrogate_window=config.surrogate_window,
+    )
+
+
+class ConvNormLIF(nn.Module):
+    """Spikes -> conv -> GroupNorm -> LIF -> spikes; the conv may down- or up-sample."""
+
+    def __init__(self, conv: nn.Module, out_channels: int, config):
+        super().__init__()
+        self.conv = conv
+        self.norm = nn.GroupNorm(config.n_groups, out_channels)
+        self.lif = make_lif(out_channels, config)
+
+    def forward(self, spikes: Tensor) -> Tensor:
+        t = spikes.shape[0]
+        return self.lif(unfold_time(self.norm(self.conv(fold_time(spikes))), t))
+
+
+class SpikingConditionalResidualBlock1d(nn.Module):
+    """conv1 -> GN -> FiLM -> LIF -> conv2 -> GN, + residual(x), summed as floats, -> LIF.
+
+    The residual is the block input through a 1x1 conv (identity when the channel count
+    does not change), added to conv2's float output before the final LIF (Fig. 3(c)).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, cond_dim: int, config):
+        super().__init__()
+        k = config.kernel_size
+        self.out_channels = out_channels
+        self.use_film_scale_modulation = config.use_film_scale_modulation
+        self.conv1 = nn.Conv1d(in_channels, out_channels, k, padding=k // 2)
+        self.norm1 = nn.GroupNorm(config.n_groups, out_channels)
+        cond_channels = out_channels * 2 if self.use_film_scale_modulation else out_channels
+        self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cond_channels))
+        self.lif1 = make_lif(out_channels, config)
+        self.conv2 = nn.Conv1d(out_channels, out_channels, k, padding=k // 2)
+        self.norm2 = nn.GroupNorm(config.n_groups, out_channels)
+        self.residual_conv = (
+            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+        )
+        self.lif_out = make_lif(out_channels, config)
+
+    def forward(self, spikes: Tensor, cond: Tensor) -> Tensor:
+        """spikes (T, B, C_in, L), cond (B, cond_dim) -> spikes (T, B, C_out, L)."""
+        t = spikes.shape[0]
+        x = fold_time(spikes)
+        h = unfold_time(self.norm1(self.conv1(x)), t)
+        film = self.cond_encoder(cond).unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
+        if self.use_film_scale_modulation:
+            scale, bias = film.chunk(2, dim=1)
+            h = torch.addcmul(bias, h, scale)
+        else:
+            h = h + film
+        h = self.lif1(h)
+        h = self.norm2(self.conv2(fold_time(h))) + self.residual_conv(x)
+        return self.lif_out(unfold_time(h, t))
+
+
+class TemporalEncodingBlock(nn.Module):
+    """Static noisy actions (B, A, H) -> spikes (T_S, B, C0, H) (the paper's Fig. 4(a)).
+
+    The input is the same at every SNN timestep, so conv and GroupNorm are computed once
+    and the float current is repeated over T_S; the LIF then turns it into a spike train.
+    """
+
+    def __init__(self, action_dim: int, out_channels: int, config):
+        super().__init__()
+        k = config.kernel_size
+        self.snn_timesteps = config.snn_timesteps
+        self.conv = nn.Conv1d(action_dim, out_channels, k, padding=k // 2)
+        self.norm = nn.GroupNorm(config.n_groups, out_channels)
+        self.lif = make_lif(out_channels, config)
+
+    def forward(self, x: Tensor) -> Tensor:
+        current = self.norm(self.conv(x))
+        return self.lif(current.unsqueeze(0).expand(self.snn_timesteps, *current.shape))
+
+
+class TemporalDecodingBlock(nn.Module):
+    """Spikes (T_S, B, C0, H) -> static noise estimate (B, A, H) (the paper's Fig. 4(b)).
+
+    A 1x1 conv per timestep (shared weights, T_S folded into the batch), then a learnable
+    weighted sum over T_S, initialised to the mean.
+    """
+
+    def __init__(self, in_channels: int, action_dim: int, snn_timesteps: int):
+        super().__init__()
+        self.conv = nn.Conv1d(in_channels, action_dim, 1)
+        self.timestep_weights = nn.Parameter(torch.full((snn_timesteps,), 1.0 / snn_timesteps))
+
+    def forward(self, spikes: Tensor) -> Tensor:
+        t = spikes.shape[0]
+        per_step = unfold_time(self.conv(fold_time(spikes)), t)
+        return torch.einsum("t,tbal->bal", self.timestep_weights, per_step)
+
+
+class SpikingConditionalUnet1d(nn.Module):
+    """Spiking twin of LeRobot's ``DiffusionConditionalUnet1d``, same call signature.
+
+    Args:
+        config: a :class:`~lerobot_sdp.configuration_sdp.SpikingDiffusionConfig` (uses
+            ``down_dims``, ``kernel_size``, ``n_groups``, ``diffusion_step_embed_dim``,
+            ``use_film_scale_modulation``, ``snn_timesteps`` and the LIF fields).
+        global_cond_dim: size of the flattened observation feature.
+    """
+
+    def __init__(self, config, global_cond_dim: int):
+        super().__init__()
+        self.config = config
+        action_dim = config.action_feature.shape[0]
+        dims = list(config.down_dims)
+        embed_dim = config.diffusion_step_embed_dim
+        self.diffusion_step_encoder = nn.Sequential(
+            DiffusionSinusoidalPosEmb(embed_dim),
+            nn.Linear(embed_dim, embed_dim * 4),
+            nn.Mish(),
+            nn.Linear(embed_dim * 4, embed_dim),
+        )
+        cond_dim = embed_dim + global_cond_dim
+
+        def res_block(c_in, c_out):
+            return SpikingConditionalResidualBlock1d(c_in, c_out, cond_dim, config)
+
+        self.encoder = TemporalEncodingBlock(action_dim, dims[0], config)
+        in_out = list(zip([dims[0], *dims[:-1]], dims))
+        self.down_modules = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(in_out):
+            is_last = i == len(in_out) - 1
+            downsample = (
+                nn.Identity() if is_last else ConvNormLIF(nn.Conv1d(c_out, c_out, 3, 2, 1), c_out, config)
+            )
+            self.down_modules.append(nn.ModuleList([res_block(c_in, c_out), res_block(c_out, c_out), downsample]))
+
+        self.mid_modules = nn.ModuleList([res_block(dims[-1], dims[-1]), res_block(dims[-1], dims[-1])])
+
+        self.up_modules = nn.ModuleList()
+        for c_out, c_in in reversed(in_out[1:]):
+            upsample = ConvNormLIF(nn.ConvTranspose1d(c_out, c_out, 4, 2, 1), c_out, config)
+            self.up_modules.append(nn.ModuleList([res_block(c_in * 2, c_out), res_block(c_out, c_out), upsample]))
+
+        k = config.kernel_size
+        self.final_conv = ConvNormLIF(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
+        self.decoder = TemporalDecodingBlock(dims[0], action_dim, config.snn_timesteps)
+
+    def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
+        """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim)."""
+        cond = self.diffusion_step_encoder(torch.as_tensor(timestep, device=x.device).expand(x.shape[0]))
+        if global_cond is not None:
+            cond = torch.cat([cond, global_cond], dim=-1)
+
+        spikes = self.encoder(x.transpose(1, 2))
+        skips = []
+        for resnet, resnet2, downsample in self.down_modules:
+            spikes = resnet2(resnet(spikes, cond), cond)
+            skips.append(spikes)
+            spikes = downsample(spikes)
+        for resnet in self.mid_modules:
+            spikes = resnet(spikes, cond)
+        for resnet, resnet2, upsample in self.up_modules:
+            spikes = torch.cat([spikes, skips.pop()], dim=2)
+            spikes = upsample(resnet2(resnet(spikes, cond), cond))
+        return self.decoder(self.final_conv(spikes)).transpose(1, 2)
+
+    def lif_nodes(self) -> list[tuple[str, LIFNode]]:
+        """Every LIF layer with its qualified name, in forward order."""
+        return [(n, m) for n, m in self.named_modules() if isinstance(m, LIFNode)]

@@ -1,0 +1,162 @@
+"""LIF dynamics (Eq. 4-5), surrogate gradient (Eq. 7) and LCMT threshold gradient (Eq. 9-11)."""
+
+import math
+
+import pytest
+import torch
+
+from lerobot_sdp.neuron import (
+    FusedLIFFunction,
+    LIFNode,
+    RectangularSurrogateSpike,
+    lif_multistep_reference,
+    m_from_threshold,
+    threshold_from_m,
+)
+
+
+def _seq(values):
+    """(T,) values -> (T, N=1, C=1, L=1) currents."""
+    return torch.tensor(values, dtype=torch.float64).view(-1, 1, 1, 1)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_lif_matches_hand_computed_sequence(fused):
+    # tau = 0.25, theta = 0.5:
+    # t0 u=0.3 -> 0; t1 u=0.25*0.3+0.3=0.375 -> 0; t2 u=0.25*0.375+0.6=0.69375 -> 1 (reset to 0);
+    # t3 u=0+0.1=0.1 -> 0; t4 u=0.025+0.49=0.515 -> 1; t5 u=0+0.5=0.5 -> 1 (H(0) = 1).
+    lif = LIFNode(1, tau=0.25, threshold_init=0.5, fused=fused).double()
+    spikes = lif(_seq([0.3, 0.3, 0.6, 0.1, 0.49, 0.5]))
+    assert spikes.flatten().tolist() == [0, 0, 1, 0, 1, 1]
+
+
+def test_lif_without_reset_would_fire_differently():
+    # After a spike the membrane is reset: a neuron that fired at t0 with u=0.9 must not carry
+    # 0.25*0.9 into t1, so 0.4 alone stays below threshold.
+    lif = LIFNode(1, tau=0.25, threshold_init=0.5).double()
+    assert lif(_seq([0.9, 0.4])).flatten().tolist() == [1, 0]
+    assert lif(_seq([0.1, 0.4])).flatten().tolist() == [0, 0]  # 0.025 + 0.4 < 0.5
+    assert lif(_seq([0.4, 0.4])).flatten().tolist() == [0, 1]  # 0.1 + 0.4 >= 0.5
+
+
+def test_surrogate_forward_is_heaviside_and_backward_is_eq7_window():
+    x = torch.tensor([-0.1, 0.0, 0.25, 0.5, 0.51, 2.0], requires_grad=True)
+    s = RectangularSurrogateSpike.apply(x, 0.5)
+    assert s.tolist() == [0, 1, 1, 1, 1, 1]
+    s.backward(torch.full_like(x, 3.0))
+    assert x.grad.tolist() == [0, 3, 3, 3, 0, 0]
+
+
+def test_surrogate_window_is_configurable():
+    x = torch.tensor([0.2, 0.3], requires_grad=True)
+    RectangularSurrogateSpike.apply(x, 0.25).sum().backward()
+    assert x.grad.tolist() == [1, 0]
+
+
+def test_threshold_parametrisation_eq9_stays_in_open_interval():
+    m = torch.linspace(-1e3, 1e3, 10001, dtype=torch.float64)
+    theta = threshold_from_m(m)
+    assert (theta > -1).all() and (theta < 1).all()
+    for target in (-0.9, -0.2, 0.0, 0.5, 0.99):
+        assert threshold_from_m(torch.tensor(m_from_threshold(target))).item() == pytest.approx(target)
+    with pytest.raises(ValueError, match=r"\(-1, 1\)"):
+        m_from_threshold(1.0)
+
+
+def test_threshold_init_sets_every_channel():
+    lif = LIFNode(7, threshold_init=0.3)
+    assert torch.allclose(lif.threshold, torch.full((7,), 0.3))
+    assert lif.m.shape == (7,)
+
+
+def test_dl_dm_matches_eq11():
+    # tau = 0 removes the membrane memory and the reset path, so autograd's dL/dm must be
+    # exactly Eq. 11: sum_t dL/ds * (-S'(u - theta)) * 1 / ((1 + m^2) sqrt(1 + m^2)),
+    # summed over every position of the channel.
+    torch.manual_seed(0)
+    T, N, C, L = 4, 3, 5, 6
+    for fused in (True, False):
+        lif = LIFNode(C, tau=0.0, threshold_init=0.4, fused=fused).double()
+        with torch.no_grad():
+            lif.m.copy_(torch.randn(C, dtype=torch.float64))
+        x = torch.rand(T, N, C, L, dtype=torch.float64) * 1.5 - 0.25
+        w = torch.randn(T, N, C, L, dtype=torch.float64)  # dL/ds
+        (lif(x) * w).sum().backward()
+        m = lif.m.detach()
+        theta = m / torch.sqrt(1 + m**2)
+        z = x - theta.view(1, 1, C, 1)
+        surrogate = ((z >= 0) & (z <= 0.5)).double()
+        dtheta_dm = 1 / ((1 + m**2) * torch.sqrt(1 + m**2))
+        expected = -(w * surrogate).sum(dim=(0, 1, 3)) * dtheta_dm
+        assert torch.allclose(lif.m.grad, expected), fused
+        assert lif.m.grad.abs().sum() > 0  # the test data exercises the window
+
+
+@pytest.mark.parametrize("tau", [0.25, 0.9])
+def test_fused_gradients_identical_to_reference(tau):
+    torch.manual_seed(1)
+    T, N, C, L = 4, 2, 6, 8
+    x = torch.randn(T, N, C, L, dtype=torch.float64) * 0.6 + 0.3
+    m = torch.randn(C, dtype=torch.float64)
+    g = torch.randn(T, N, C, L, dtype=torch.float64)
+    grads = []
+    for fn in (
+        lambda x, th: FusedLIFFunction.apply(x, th, tau, 0.5),
+        lambda x, th: lif_multistep_reference(x, th, tau, 0.5),
+    ):
+        xi = x.clone().requires_grad_()
+        mi = m.clone().requires_grad_()
+        s = fn(xi, threshold_from_m(mi))
+        (s * g).sum().backward()
+        grads.append((s.detach(), xi.grad, mi.grad))
+    (s_f, gx_f, gm_f), (s_r, gx_r, gm_r) = grads
+    assert torch.equal(s_f, s_r)
+    assert torch.allclose(gx_f, gx_r, atol=1e-12)
+    assert torch.allclose(gm_f, gm_r, atol=1e-12)
+    assert gx_f.abs().sum() > 0 and gm_f.abs().sum() > 0
+
+
+def test_fused_gradcheck_against_reference_on_float32_default_path():
+    torch.manual_seed(2)
+    lif_f = LIFNode(4, fused=True)
+    lif_r = LIFNode(4, fused=False)
+    lif_r.load_state_dict(lif_f.state_dict())
+    x = torch.randn(4, 3, 4, 5)
+    outs = []
+    for lif in (lif_f, lif_r):
+        xi = x.clone().requires_grad_()
+        lif(xi).pow(2).mul(torch.arange(5.0)).sum().backward()
+        outs.append((xi.grad, lif.m.grad))
+    assert torch.allclose(outs[0][0], outs[1][0])
+    assert torch.allclose(outs[0][1], outs[1][1])
+
+
+def test_fixed_threshold_mode_has_no_learnable_threshold():
+    lif = LIFNode(3, threshold_mode="fixed", threshold_init=0.5, threshold_offset=-0.002)
+    assert list(lif.parameters()) == []
+    assert torch.allclose(lif.threshold, torch.full((3,), 0.498))
+    x = torch.full((1, 1, 3, 1), 0.499)
+    assert lif(x).flatten().tolist() == [1, 1, 1]
+
+
+def test_channel_wise_thresholds_act_per_channel():
+    lif = LIFNode(2, tau=0.0)
+    with torch.no_grad():
+        lif.m.copy_(torch.tensor([m_from_threshold(0.2), m_from_threshold(0.8)]))
+    x = torch.full((1, 1, 2, 1), 0.5)
+    assert lif(x).flatten().tolist() == [1, 0]
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="threshold_mode"):
+        LIFNode(2, threshold_mode="adaptive")
+    with pytest.raises(ValueError, match="channels"):
+        LIFNode(2)(torch.zeros(4, 1, 3, 5))
+
+
+def test_no_state_leaks_between_calls():
+    lif = LIFNode(1, tau=1.0, threshold_init=0.5)
+    x = _seq([0.3]).float()
+    assert lif(x).item() == 0
+    assert lif(x).item() == 0  # would be 1 if the previous call's 0.3 were still there
+    assert not math.isnan(lif.threshold.item())
