@@ -179,3 +179,23 @@ def test_lerobot_eval_from_hub_repo_id_offline(trained):
     cache = tmp / "hf_cache"
     publish_to_cache(out / "checkpoints" / "000004" / "pretrained_model", "someuser/sdp-tiny", cache / "hub")
     _eval("someuser/sdp-tiny", tmp / "eval_hub", env_extra={"HF_HOME": str(cache), "HF_HUB_CACHE": str(cache / "hub")})
+
+
+def test_energy_command_on_a_trained_checkpoint(trained):
+    tmp, data, out, _ = trained
+    report_dir = tmp / "energy"
+    log = _run(
+        "lerobot-sdp-energy",
+        f"--policy.path={out / 'checkpoints' / '000004' / 'pretrained_model'}",
+        "--dataset.repo_id=local/tiny_pusht",
+        f"--dataset.root={data}",
+        "--n-batches=1",
+        "--batch-size=4",
+        f"--output-dir={report_dir}",
+    )
+    assert "reduction" in log and "Measuring firing rates" in log
+    result = json.loads((report_dir / "energy.json").read_text())
+    assert result["n_samples"] == 4 and result["totals"]["per_action_chunk"]["num_inference_steps"] == 2
+    assert all(0 <= r["firing_rate"] <= 1 for r in result["snn_layers"] if r["kind"] == "spike")
+    for name in ("firing_rates.png", "thresholds.png", "energy.png"):
+        assert (report_dir / name).stat().st_size > 5000
