@@ -6,6 +6,8 @@
 #
 #   DATASET_ROOT=~/data/pusht_keypoints OUT=~/runs STEPS=3000 bash benchmarks/train_pusht_cpu_budget.sh
 #
+# RUNS picks a subset (default: "sdp sdp_fixed ann").
+#
 # Convert the dataset first: lerobot-sdp-convert-pusht ZARR --root "$DATASET_ROOT".
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
@@ -22,10 +24,14 @@ run() {  # name config
     --batch_size=64 --steps="$STEPS" --save_freq="$SAVE_FREQ" --log_freq=100 \
     --env_eval_freq=0 --num_workers=1 --output_dir="$OUT/$1" > "$OUT/$1.log" 2>&1
 }
+declare -A CONFIG=(
+  [sdp]=sdp_pusht_keypoints.json
+  [sdp_fixed]=sdp_pusht_keypoints_fixed_threshold.json
+  [ann]=diffusion_pusht_keypoints.json
+)
 mkdir -p "$OUT"
-start=$(date +%s)
-run sdp sdp_pusht_keypoints.json &
-run sdp_fixed sdp_pusht_keypoints_fixed_threshold.json &
-run ann diffusion_pusht_keypoints.json &
+for name in ${RUNS:-sdp sdp_fixed ann}; do
+  ( start=$(date +%s); run "$name" "${CONFIG[$name]}"
+    echo "$name: $STEPS steps in $(( $(date +%s) - start )) s" | tee "$OUT/$name.wall_time" ) &
+done
 wait
-echo "all three runs finished in $(( $(date +%s) - start )) s" | tee "$OUT/wall_time.txt"

@@ -89,6 +89,25 @@ def lif_multistep_reference(x_seq: Tensor, theta: Tensor, tau: float, window: fl
     return torch.stack(spikes)
 
 
+def lif_forward_loop(x_seq: Tensor, theta: Tensor, tau: float, u_seq: Tensor | None = None) -> Tensor:
+    """The T_S loop of charge, fire, reset with three in-place kernels per timestep, no graph.
+
+    ``theta`` broadcasts over one timestep (N, C, L). When ``u_seq`` is given, the membrane
+    potentials are written into it for the backward pass.
+    """
+    s_seq = torch.empty_like(x_seq)
+    v = None
+    for t in range(x_seq.shape[0]):
+        if v is None:
+            u = x_seq[t] if u_seq is None else u_seq[t].copy_(x_seq[t])
+        else:
+            u = torch.add(x_seq[t], v, alpha=tau, out=None if u_seq is None else u_seq[t])  # charge
+        s = torch.ge(u, theta, out=s_seq[t])  # fire
+        if t + 1 < x_seq.shape[0]:
+            v = torch.addcmul(u, u, s, value=-1.0)  # reset: u * (1 - s)
+    return s_seq
+
+
 class FusedLIFFunction(torch.autograd.Function):
     """The multi-step LIF as a single autograd node, with hand-written BPTT.
 
@@ -102,16 +121,8 @@ class FusedLIFFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x_seq: Tensor, theta: Tensor, tau: float, window: float) -> Tensor:
-        theta_b = _channel_view(theta, x_seq.ndim)[0]
         u_seq = torch.empty_like(x_seq)
-        s_seq = torch.empty_like(x_seq)
-        v = None
-        for t in range(x_seq.shape[0]):
-            u = x_seq[t] if v is None else torch.add(x_seq[t], v, alpha=tau)
-            s = u >= theta_b
-            u_seq[t] = u
-            s_seq[t] = s
-            v = u.masked_fill(s, 0.0)
+        s_seq = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], tau, u_seq)
         ctx.save_for_backward(u_seq, s_seq, theta)
         ctx.tau, ctx.window = tau, window
         return s_seq
@@ -119,26 +130,23 @@ class FusedLIFFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         u_seq, s_seq, theta = ctx.saved_tensors
-        tau, window = ctx.tau, ctx.window
-        theta_b = _channel_view(theta, u_seq.ndim)
-        surrogate = surrogate_window(u_seq - theta_b, window)
+        tau = ctx.tau
+        surrogate = surrogate_window(u_seq - _channel_view(theta, u_seq.ndim), ctx.window)
+        not_fired = 1 - s_seq
         grad_x = torch.empty_like(u_seq)
-        grad_s_total = torch.empty_like(u_seq)
-        grad_v = None
+        grad_s = torch.empty_like(u_seq)
         for t in range(u_seq.shape[0] - 1, -1, -1):
-            if grad_v is None:
-                grad_s = grad_out[t]
-                grad_u = grad_s * surrogate[t]
-            else:
-                grad_s = grad_out[t] - u_seq[t] * grad_v
-                grad_u = grad_s * surrogate[t] + (1 - s_seq[t]) * grad_v
-            grad_s_total[t] = grad_s
-            grad_x[t] = grad_u
-            grad_v = tau * grad_u
+            if t == u_seq.shape[0] - 1:
+                grad_s[t] = grad_out[t]
+                torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
+            else:  # grad_x[t + 1] is dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
+                torch.addcmul(grad_out[t], u_seq[t], grad_x[t + 1], value=-tau, out=grad_s[t])
+                torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
+                grad_x[t].addcmul_(not_fired[t], grad_x[t + 1], value=tau)
         grad_theta = None
         if ctx.needs_input_grad[1]:
             reduce_dims = [d for d in range(u_seq.ndim) if d != 2]
-            grad_theta = -(grad_s_total * surrogate).sum(dim=reduce_dims)
+            grad_theta = -(grad_s * surrogate).sum(dim=reduce_dims)
         return grad_x, grad_theta, None, None
 
 
@@ -193,10 +201,13 @@ class LIFNode(nn.Module):
     def forward(self, x_seq: Tensor) -> Tensor:
         if x_seq.shape[2] != self.channels:
             raise ValueError(f"LIFNode expects {self.channels} channels on dim 2, got shape {tuple(x_seq.shape)}")
-        if self.fused:
-            spikes = FusedLIFFunction.apply(x_seq, self.threshold, self.tau, self.surrogate_window)
-        else:
-            spikes = lif_multistep_reference(x_seq, self.threshold, self.tau, self.surrogate_window)
+        theta = self.threshold
+        if not self.fused:
+            spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate_window)
+        elif torch.is_grad_enabled() and (x_seq.requires_grad or theta.requires_grad):
+            spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate_window)
+        else:  # inference: no graph, no stored potentials
+            spikes = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], self.tau)
         if self.training:  # for the training log; inference skips the extra reduction
             self.firing_rate = spikes.detach().mean()
         return spikes

@@ -61,8 +61,15 @@ class ConvNormLIF(nn.Module):
 class SpikingConditionalResidualBlock1d(nn.Module):
     """conv1 -> GN -> FiLM -> LIF -> conv2 -> GN, + residual(x), summed as floats, -> LIF.
 
-    The residual is the block input through a 1x1 conv (identity when the channel count
-    does not change), added to conv2's float output before the final LIF (Fig. 3(c)).
+    The residual is the block input through a 1x1 conv and GN (identity when the channel
+    count does not change), added to conv2's float output before the final LIF (Fig. 3(c)).
+
+    Two initialisation choices keep the deep binary network trainable (measured: a small
+    SDP fitting fixed Push-T-shaped batches gets nowhere in 60 Adam steps without them):
+    FiLM scales as (1 + scale), so conv1's path starts open rather than multiplied by ~0
+    (an ANN recovers from that, a silent LIF layer gets no surrogate gradient); and conv2's
+    GroupNorm starts with zero gain, so each block starts as LIF(residual(x)), which passes
+    the input spikes through unchanged when the residual is the identity.
     """
 
     def __init__(self, in_channels: int, out_channels: int, cond_dim: int, config):
@@ -77,8 +84,11 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         self.lif1 = make_lif(out_channels, config)
         self.conv2 = nn.Conv1d(out_channels, out_channels, k, padding=k // 2)
         self.norm2 = nn.GroupNorm(config.n_groups, out_channels)
+        nn.init.zeros_(self.norm2.weight)
         self.residual_conv = (
-            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+            nn.Sequential(nn.Conv1d(in_channels, out_channels, 1), nn.GroupNorm(config.n_groups, out_channels))
+            if in_channels != out_channels
+            else nn.Identity()
         )
         self.lif_out = make_lif(out_channels, config)
 
@@ -90,7 +100,7 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         film = self.cond_encoder(cond).unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
         if self.use_film_scale_modulation:
             scale, bias = film.chunk(2, dim=1)
-            h = torch.addcmul(bias, h, scale)
+            h = torch.addcmul(bias + h, h, scale)  # (1 + scale) * h + bias
         else:
             h = h + film
         h = self.lif1(h)

@@ -160,3 +160,17 @@ def test_no_state_leaks_between_calls():
     assert lif(x).item() == 0
     assert lif(x).item() == 0  # would be 1 if the previous call's 0.3 were still there
     assert not math.isnan(lif.threshold.item())
+
+
+def test_inference_path_gives_the_same_spikes_as_training_paths():
+    torch.manual_seed(3)
+    lif = LIFNode(5, tau=0.4)
+    x = torch.randn(4, 2, 5, 7) * 0.8 + 0.3
+    with torch.no_grad():
+        inference = lif(x)
+    training = lif(x)  # m requires grad: the fused autograd node
+    lif.fused = False
+    reference = lif(x)
+    assert training.requires_grad and not inference.requires_grad
+    assert torch.equal(inference, training) and torch.equal(inference, reference)
+    assert 0 < inference.mean() < 1

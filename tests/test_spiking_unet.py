@@ -66,6 +66,9 @@ def test_every_conv_but_the_encoding_conv_sees_only_spikes():
 
 def test_blocks_pass_binary_spikes_and_residual_sum_is_float_before_lif():
     unet, config = _unet()
+    for module in unet.modules():  # conv2's GN starts at zero gain; give it a trained-like one
+        if isinstance(module, SpikingConditionalResidualBlock1d):
+            nn.init.normal_(module.norm2.weight)
     block_outputs, lif_inputs = [], []
     for module in unet.modules():
         if isinstance(module, (SpikingConditionalResidualBlock1d, ConvNormLIF)):
@@ -110,6 +113,13 @@ def test_batch_items_do_not_interact():
     full = unet(x, t, cond)
     alone = unet(x[2:3], t[2:3], cond[2:3])
     assert torch.allclose(full[2:3], alone, atol=1e-5)
+
+
+def test_identity_residual_blocks_start_as_spike_pass_through():
+    unet, config = _unet()
+    block = unet.down_modules[0][1]  # C0 -> C0: identity residual
+    spikes = (torch.rand(config.snn_timesteps, 3, 32, 16) > 0.6).float()
+    assert torch.equal(block(spikes, torch.randn(3, block.cond_encoder[1].in_features)), spikes)
 
 
 def test_decoding_block_starts_as_mean_over_timesteps():

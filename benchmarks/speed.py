@@ -1,0 +1,250 @@
+"""SDP vs LeRobot's Diffusion Policy: training-step time, action-chunk latency, memory, in one process.
+
+    python benchmarks/speed.py                      # full table, writes outputs/speed/speed.json
+    python benchmarks/speed.py --quick              # small size, fewer repeats (a smoke run)
+
+For each U-Net size (the Push-T default (256, 512, 1024) and (64, 128, 256)) it times, on the
+same machine and in the same process, with medians over repeats:
+
+* the training step at batch 64: forward + backward + Adam step;
+* the action chunk at batch 1: ``predict_action_chunk`` with DDPM-100 and DDIM-10;
+* memory: tensors autograd saves for backward in one training step (CPU), and peak CUDA memory;
+
+for the ANN and for SDP at T_S in {1, 2, 4, 8}, and reports SDP / ANN ratios. It also times the
+plain (unfused, per-step autograd) LIF against the fused one, and the cost of the spiking
+diagnostics that ``forward`` returns for ``lerobot-train``'s log. Runs on CUDA too when present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
+from lerobot_sdp.neuron import LIFNode
+
+FEATURES = {
+    "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+    "observation.environment_state": PolicyFeature(FeatureType.ENV, (16,)),
+}
+ACTION = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
+SIZES = {"default": ((256, 512, 1024), 256), "small": ((64, 128, 256), 128)}
+
+
+def make_policy(kind: str, dims, embed, device, snn_timesteps=4):
+    common = dict(
+        input_features=dict(FEATURES), output_features=dict(ACTION), device=device, down_dims=dims,
+        diffusion_step_embed_dim=embed, horizon=16, n_action_steps=8, n_obs_steps=2,
+    )
+    torch.manual_seed(0)
+    if kind == "ann":
+        policy = DiffusionPolicy(DiffusionConfig(pretrained_backbone_weights=None, **common))
+    else:
+        policy = SpikingDiffusionPolicy(SpikingDiffusionConfig(snn_timesteps=snn_timesteps, **common))
+    return policy.to(device)
+
+
+def train_batch(batch_size, device):
+    g = torch.Generator().manual_seed(0)
+    batch = {
+        "observation.state": torch.rand(batch_size, 2, 2, generator=g) * 2 - 1,
+        "observation.environment_state": torch.rand(batch_size, 2, 16, generator=g) * 2 - 1,
+        "action": torch.rand(batch_size, 16, 2, generator=g) * 2 - 1,
+        "action_is_pad": torch.zeros(batch_size, 16, dtype=torch.bool),
+    }
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def sync(device):
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def median_time(fn, repeats, warmup, device):
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        sync(device)
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def time_train_step(policy, batch, repeats, warmup, device, forward=None):
+    policy.train()
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
+    forward = forward or policy.forward
+
+    def step():
+        loss, _ = forward(batch)
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+    return median_time(step, repeats, warmup, device)
+
+
+def saved_activation_mb(policy, batch):
+    """Bytes autograd saves for backward in one training forward (CPU memory proxy)."""
+    policy.train()
+    seen, total = set(), 0
+
+    def pack(t):
+        nonlocal total
+        key = (t.untyped_storage().data_ptr(), t.untyped_storage().nbytes())
+        if key not in seen:
+            seen.add(key)
+            total += key[1]
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        loss, _ = policy.forward(batch)
+    loss.backward()
+    policy.zero_grad(set_to_none=True)
+    return total / 2**20
+
+
+def time_chunk(policy, scheduler, steps, repeats, warmup, device):
+    from lerobot.policies.diffusion.modeling_diffusion import _make_noise_scheduler
+
+    cfg = policy.config
+    policy.diffusion.noise_scheduler = _make_noise_scheduler(
+        scheduler, num_train_timesteps=cfg.num_train_timesteps, beta_start=cfg.beta_start, beta_end=cfg.beta_end,
+        beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample, clip_sample_range=cfg.clip_sample_range,
+        prediction_type=cfg.prediction_type,
+    )
+    policy.diffusion.num_inference_steps = steps
+    policy.eval()
+    batch = {k: v[:1] for k, v in train_batch(1, device).items() if k.startswith("observation.")}
+    return median_time(lambda: policy.predict_action_chunk(batch), repeats, warmup, device)
+
+
+def set_lif_fused(policy, fused: bool):
+    for m in policy.modules():
+        if isinstance(m, LIFNode):
+            m.fused = fused
+
+
+def forward_without_diagnostics(policy):
+    """The plain DiffusionPolicy loss with LIF rate recording off: what diagnostics cost is the difference."""
+
+    def forward(batch):
+        for m in policy.modules():
+            if isinstance(m, LIFNode):
+                m.training = False
+        return DiffusionPolicy.forward(policy, batch)
+
+    return forward
+
+
+def run(device, sizes, timesteps, repeats, ddpm_repeats, batch_size):
+    rows = []
+    for size in sizes:
+        dims, embed = SIZES[size]
+        batch = train_batch(batch_size, device)
+        variants = [("ann", None)] + [("sdp", ts) for ts in timesteps]
+        for kind, ts in variants:
+            policy = make_policy(kind, dims, embed, device, ts or 4)
+            row = {"device": device, "size": size, "down_dims": list(dims), "policy": kind, "snn_timesteps": ts}
+            row["train_step_s"] = time_train_step(policy, batch, repeats, 2, device)
+            if device == "cuda":
+                torch.cuda.reset_peak_memory_stats()
+                time_train_step(policy, batch, 1, 0, device)
+                row["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
+            row["saved_activations_mb"] = saved_activation_mb(policy, batch)
+            row["chunk_ddim10_s"] = time_chunk(policy, "DDIM", 10, repeats, 1, device)
+            row["chunk_ddpm100_s"] = time_chunk(policy, "DDPM", 100, ddpm_repeats, 1, device)
+            if kind == "sdp" and ts == 4:
+                row["train_step_no_diagnostics_s"] = time_train_step(
+                    policy, batch, repeats, 1, device, forward_without_diagnostics(policy)
+                )
+                set_lif_fused(policy, False)
+                row["train_step_plain_lif_s"] = time_train_step(policy, batch, repeats, 1, device)
+                row["chunk_ddim10_plain_lif_s"] = time_chunk(policy, "DDIM", 10, repeats, 1, device)
+                set_lif_fused(policy, True)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            del policy
+    ann = {(r["device"], r["size"]): r for r in rows if r["policy"] == "ann"}
+    for r in rows:
+        base = ann[(r["device"], r["size"])]
+        for key in ("train_step_s", "chunk_ddim10_s", "chunk_ddpm100_s", "saved_activations_mb"):
+            r[f"{key}_vs_ann"] = r[key] / base[key]
+    return rows
+
+
+def table(rows) -> str:
+    head = (f"{'device':<6} {'size':<8} {'policy':<7} {'T_S':>3} {'train s':>8} {'x ANN':>6} {'DDIM-10 s':>10} "
+            f"{'x ANN':>6} {'DDPM-100 s':>10} {'x ANN':>6} {'saved MB':>9}")
+    lines = [head]
+    for r in rows:
+        lines.append(
+            f"{r['device']:<6} {r['size']:<8} {r['policy']:<7} {r['snn_timesteps'] or '-':>3} "
+            f"{r['train_step_s']:8.3f} {r['train_step_s_vs_ann']:6.2f} {r['chunk_ddim10_s']:10.4f} "
+            f"{r['chunk_ddim10_s_vs_ann']:6.2f} {r['chunk_ddpm100_s']:10.3f} {r['chunk_ddpm100_s_vs_ann']:6.2f} "
+            f"{r['saved_activations_mb']:9.1f}"
+        )
+    for r in rows:
+        if "train_step_plain_lif_s" in r:
+            lines.append(
+                f"{r['device']} {r['size']} T_S=4: plain LIF train {r['train_step_plain_lif_s']:.3f} s "
+                f"(fused {r['train_step_s']:.3f} s), plain LIF DDIM-10 {r['chunk_ddim10_plain_lif_s']:.4f} s "
+                f"(fused {r['chunk_ddim10_s']:.4f} s); diagnostics cost "
+                f"{100 * (r['train_step_s'] / r['train_step_no_diagnostics_s'] - 1):+.1f}% of a training step"
+            )
+    return "\n".join(lines)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small size, T_S in {1, 4}, 3 repeats")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--ddpm-repeats", type=int, default=3)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--output", type=Path, default=Path("outputs/speed/speed.json"))
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    sizes, timesteps, repeats = (["small"], [1, 4], 3) if args.quick else (["default", "small"], [1, 2, 4, 8], args.repeats)
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    rows = []
+    for device in devices:
+        rows += run(device, sizes, timesteps, repeats, min(args.ddpm_repeats, repeats), args.batch_size)
+    machine = {
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_model": _cpu_model(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+    }
+    print(table(rows))
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
+    print(f"machine: {machine}\nwrote {args.output}")
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+"""Validation action MSE along training (the paper's Fig. 8, on Push-T): generated vs held-out actions.
+
+    python benchmarks/validation_mse.py --runs outputs/pusht_cpu_budget/{sdp,sdp_fixed,ann} \\
+        --dataset.root ~/data/pusht_keypoints --episodes 196-205 --output outputs/validation_mse
+
+For every checkpoint of every run, the policy generates action chunks for ``--samples`` frames
+drawn (with a fixed seed) from the held-out episodes, with its own scheduler and number of
+denoising steps. The MSE is taken in the policy's normalized action space ([-1, 1] with the
+default MIN_MAX), over the ``n_action_steps`` executed actions, padding excluded. Writes
+``validation_mse.json`` and ``validation_mse.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.configs.policies import PreTrainedConfig
+
+import lerobot_sdp  # noqa: F401  (registers "sdp")
+
+
+def parse_episodes(text: str) -> list[int]:
+    first, _, last = text.partition("-")
+    return list(range(int(first), int(last or first) + 1))
+
+
+@torch.no_grad()
+def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int], samples: int, seed: int) -> float:
+    config = PreTrainedConfig.from_pretrained(model_dir)
+    policy = get_policy_class(config.type).from_pretrained(model_dir, config=config)
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(model_dir))
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    dataset = LeRobotDataset(repo_id, root=root, episodes=episodes, delta_timestamps=resolve_delta_timestamps(config, meta))
+    g = torch.Generator().manual_seed(seed)
+    index = torch.randperm(len(dataset), generator=g)[:samples]
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, index.tolist()), batch_size=64)
+    start, stop = config.n_obs_steps - 1, config.n_obs_steps - 1 + config.n_action_steps
+    total, count = 0.0, 0
+    torch.manual_seed(seed)
+    for batch in loader:
+        batch = preprocessor(batch)
+        policy.reset()
+        obs = {k: v for k, v in batch.items() if k.startswith("observation.")}
+        pred = policy.predict_action_chunk(obs)
+        target = batch["action"][:, start:stop]
+        valid = ~batch["action_is_pad"][:, start:stop]
+        total += ((pred - target) ** 2).mean(-1)[valid].sum().item()
+        count += valid.sum().item()
+    return total / count
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", nargs="+", type=Path, required=True, help="lerobot-train output dirs")
+    parser.add_argument("--dataset.repo_id", dest="repo_id", default="local/pusht_keypoints")
+    parser.add_argument("--dataset.root", dest="root", required=True)
+    parser.add_argument("--episodes", default="196-205", help="held-out episodes, e.g. 196-205")
+    parser.add_argument("--samples", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--output", type=Path, default=Path("outputs/validation_mse"))
+    args = parser.parse_args()
+    episodes = parse_episodes(args.episodes)
+    results = {}
+    for run in args.runs:
+        curve = []
+        for ckpt in sorted((run / "checkpoints").iterdir()):
+            if not ckpt.name.isdigit():
+                continue
+            mse = checkpoint_mse(ckpt / "pretrained_model", args.repo_id, args.root, episodes, args.samples, args.seed)
+            curve.append({"step": int(ckpt.name), "mse": mse})
+            print(f"{run.name} step {int(ckpt.name)}: validation action MSE {mse:.4f}", flush=True)
+        results[run.name] = curve
+    args.output.mkdir(parents=True, exist_ok=True)
+    (args.output / "validation_mse.json").write_text(
+        json.dumps({"episodes": args.episodes, "samples": args.samples, "curves": results}, indent=2)
+    )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, curve in results.items():
+        ax.plot([c["step"] for c in curve], [c["mse"] for c in curve], marker="o", label=name)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("validation action MSE (normalized)")
+    ax.set_title(f"Push-T held-out episodes {args.episodes}")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(args.output / "validation_mse.png", dpi=120)
+    print(f"wrote {args.output / 'validation_mse.json'} and validation_mse.png")
+
+
+if __name__ == "__main__":
+    main()
