@@ -119,10 +119,11 @@ def replay_recorded_state(pusht, state: np.ndarray) -> tuple[dict, float]:
     ``reset(options={"reset_to_state": state})`` sets the block's position before its angle
     (gym-pusht's legacy order). pymunk rotates a body about its centre of gravity, which for the
     T is 45 px from the body origin, so that order leaves the block up to 90 px away from the
-    recorded pose. Measured on the 206 demonstrations: replaying frame i and stepping its action
-    lands the block a median 32 px from frame i+1 in legacy order, 1.3 px with the angle set
-    first (``tests/test_convert_pusht.py`` checks this). So after the reset (which also places
-    the agent) the recorded block pose is set angle first, then position.
+    recorded pose. Replaying frame i and stepping its action lands the block a median 34 px from
+    frame i+1 in legacy order and 1.1 px with the angle set first (200 frames of the 206
+    demonstrations, ``benchmarks/pusht_replay_check.py``; ``tests/test_convert_pusht.py`` checks
+    it). So after the reset (which also places the agent) the recorded block pose is set angle
+    first, then position.
     """
     pusht.reset(options={"reset_to_state": state})
     pusht.block.angle = float(state[4])

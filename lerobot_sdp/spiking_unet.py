@@ -64,8 +64,9 @@ class SpikingConditionalResidualBlock1d(nn.Module):
     The residual is the block input through a 1x1 conv and GN (identity when the channel
     count does not change), added to conv2's float output before the final LIF (Fig. 3(c)).
 
-    Two initialisation choices keep the deep binary network trainable (measured: a small
-    SDP fitting fixed Push-T-shaped batches gets nowhere in 60 Adam steps without them):
+    Two initialisation choices keep the deep binary network trainable (``benchmarks/
+    trainability.py``: fitting one Push-T-shaped batch for 60 Adam steps, a small SDP ends at
+    loss 1.007 without them and 0.898 with them; the ANN at 0.057):
     FiLM scales as (1 + scale), so conv1's path starts open rather than multiplied by ~0
     (an ANN recovers from that, a silent LIF layer gets no surrogate gradient); and conv2's
     GroupNorm starts with zero gain, so each block starts as LIF(residual(x)), which passes
