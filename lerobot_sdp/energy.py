@@ -323,7 +323,6 @@ def measure_energy(
     if encoder_counter is not None:  # batch_size stays 1, so rows hold whole-call sums
         encoder_counter.remove()
         encoder_macs = sum(r.macs for r in encoder_counter.rows.values()) / n_samples
-    cond_dim = unet.down_modules[0][0].cond_encoder[-1].in_features - config.diffusion_step_embed_dim
     return EnergyReport(
         preset=preset if (e_ac_pj, e_mac_pj) == (None, None) else f"{preset} (overridden)",
         e_ac_pj=e_ac,
@@ -332,10 +331,14 @@ def measure_energy(
         num_inference_steps=steps,
         n_samples=n_samples,
         snn_layers=counter.results(),
-        ann_layers=count_ann_twin(config, cond_dim),
+        ann_layers=count_ann_twin(config, unet.global_cond_dim),
         encoder_macs_per_chunk=encoder_macs,
         thresholds={name: lif.threshold.detach().cpu().tolist() for name, lif in unet.lif_nodes()},
     )
+
+
+def _short(name: str) -> str:
+    return name.replace("down_modules", "down").replace("up_modules", "up").replace("mid_modules", "mid")
 
 
 def save_figures(report: EnergyReport, out_dir: Path) -> list[Path]:
@@ -355,8 +358,7 @@ def save_figures(report: EnergyReport, out_dir: Path) -> list[Path]:
         ax.bar([i + t * width for i in range(len(spike_rows))], [r.firing_rate_per_timestep[t] for r in spike_rows],
                width=width, label=f"t = {t + 1}")
     ax.set_xticks([i + 0.4 - width / 2 for i in range(len(spike_rows))])
-    ax.set_xticklabels([r.name.replace("down_modules", "down").replace("up_modules", "up").replace("mid_modules", "mid")
-                        for r in spike_rows], rotation=75, fontsize=7)
+    ax.set_xticklabels([_short(r.name) for r in spike_rows], rotation=75, fontsize=7)
     ax.set_ylabel("input firing rate psi")
     ax.set_title("Firing rate of the spikes entering each layer, per SNN timestep")
     ax.legend(fontsize=8)
@@ -369,8 +371,7 @@ def save_figures(report: EnergyReport, out_dir: Path) -> list[Path]:
     names = list(report.thresholds)
     ax.boxplot([report.thresholds[n] for n in names], showfliers=True)
     ax.set_xticks(range(1, len(names) + 1))
-    ax.set_xticklabels([n.replace("down_modules", "down").replace("up_modules", "up").replace("mid_modules", "mid")
-                        for n in names], rotation=75, fontsize=7)
+    ax.set_xticklabels([_short(n) for n in names], rotation=75, fontsize=7)
     ax.set_ylabel("membrane threshold theta_c")
     ax.set_title("Per-channel LIF thresholds of each layer (LCMT)")
     fig.tight_layout()

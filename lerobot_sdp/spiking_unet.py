@@ -160,6 +160,7 @@ class SpikingConditionalUnet1d(nn.Module):
     def __init__(self, config, global_cond_dim: int):
         super().__init__()
         self.config = config
+        self.global_cond_dim = global_cond_dim
         action_dim = config.action_feature.shape[0]
         dims = list(config.down_dims)
         embed_dim = config.diffusion_step_embed_dim
