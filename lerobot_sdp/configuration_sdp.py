@@ -1,13 +1,13 @@
 """Configuration of the Spiking Diffusion Policy (SDP), registered with LeRobot as ``"sdp"``."""
 
-from __future__ import annotations
-
 from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+from lerobot_sdp.neuron import SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
 
@@ -22,13 +22,22 @@ class SpikingDiffusionConfig(DiffusionConfig):
     defaults are the paper's Push-T low-dimensional recipe (Chi et al.'s UNet low-dim
     setting): ``n_obs_steps=2, horizon=16, n_action_steps=8, down_dims=(256, 512, 1024),
     kernel_size=5, n_groups=8, diffusion_step_embed_dim=256``, DDPM with 100 train steps,
-    ``squaredcos_cap_v2``, epsilon prediction and clipped samples. Two defaults differ from
-    ``DiffusionConfig`` so that nothing needs the network or leaves inputs unscaled:
+    ``squaredcos_cap_v2`` and clipped samples. Two defaults differ from ``DiffusionConfig``
+    so that nothing needs the network or leaves inputs unscaled:
 
     * ``normalization_mapping`` also maps ``"ENV"`` to MIN_MAX, so
       ``observation.environment_state`` (Push-T keypoints in pixels) reaches the network in
       [-1, 1], as in Chi et al. An ANN baseline should pass the same mapping.
     * ``pretrained_backbone_weights=None``: no ImageNet download for image inputs.
+
+    Three defaults differ from the paper because, measured on the real Push-T data
+    (``benchmarks/ablation.py``, README "What makes SDP train"), SDP does not learn with
+    them: the spike's surrogate gradient is spikingjelly's ``"atan"`` (Eq. 7's one-sided
+    rectangle gives no gradient to a neuron below its threshold), the denoiser predicts the
+    clean action (``prediction_type="sample"``; epsilon asks the binary network to carry the
+    noisy input through to a precision a spike code lacks), and the learning rate is 1e-3
+    (LeRobot's Diffusion preset, 1e-4, is tuned for the ANN). The paper as written is
+    ``configs/sdp_pusht_keypoints_paper.json``.
 
     SDP fields:
         snn_timesteps: T_S, SNN timesteps per denoiser call (paper: 4; Table III ablates 1-8).
@@ -39,15 +48,24 @@ class SpikingDiffusionConfig(DiffusionConfig):
             for ``"fixed"`` the constant threshold (> 0).
         threshold_offset: added to the fixed threshold (Table II sweeps -0.003 ... +0.003);
             must be 0 with ``"lcmt"``.
-        surrogate_window: width w of the rectangular surrogate of Eq. 7
-            (dS/dx = 1 for 0 <= x <= w); the paper's w is 0.5.
+        surrogate: the surrogate derivative of the spike (``lerobot_sdp.neuron.SURROGATES``):
+            ``"rect"`` is the paper's Eq. 7 (dS/dx = 1 for 0 <= u - theta <= w), one-sided, so a
+            neuron below its threshold gets no gradient; ``"rect_symmetric"`` (|x| <= w/2),
+            ``"triangle"`` (1 - |x|/w), ``"atan"`` and ``"sigmoid"`` (spikingjelly's forms).
+        surrogate_window: width w of ``"rect"``, ``"rect_symmetric"`` and ``"triangle"``
+            (the paper's w is 0.5).
+        surrogate_alpha: sharpness of ``"atan"`` / ``"sigmoid"``; None takes spikingjelly's
+            default (2 and 4, both a peak derivative of 1).
+        threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
+            group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
     n_obs_steps: int = 2
     horizon: int = 16
     n_action_steps: int = 8
-    drop_n_last_frames: int = 7  # horizon - n_action_steps - n_obs_steps + 1
+    # None: horizon - n_action_steps - n_obs_steps + 1, the last start frame with a full action chunk
+    drop_n_last_frames: int | None = None
     down_dims: tuple[int, ...] = (256, 512, 1024)
     kernel_size: int = 5
     n_groups: int = 8
@@ -61,6 +79,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
         }
     )
     pretrained_backbone_weights: str | None = None
+    prediction_type: str = "sample"
+    optimizer_lr: float = 1e-3
 
     # Spiking U-Net.
     snn_timesteps: int = 4
@@ -68,10 +88,15 @@ class SpikingDiffusionConfig(DiffusionConfig):
     threshold_mode: str = "lcmt"
     threshold_init: float = 0.5
     threshold_offset: float = 0.0
+    surrogate: str = "atan"
     surrogate_window: float = 0.5
+    surrogate_alpha: float | None = None
+    threshold_lr: float | None = None
 
     def __post_init__(self):
         super().__post_init__()
+        if self.drop_n_last_frames is None:
+            self.drop_n_last_frames = self.horizon - self.n_action_steps - self.n_obs_steps + 1
         if not isinstance(self.snn_timesteps, int) or self.snn_timesteps < 1:
             raise ValueError(f"`snn_timesteps` must be an integer >= 1, got {self.snn_timesteps!r}.")
         if not 0.0 <= self.lif_tau <= 1.0:
@@ -91,8 +116,14 @@ class SpikingDiffusionConfig(DiffusionConfig):
                 "`threshold_init` + `threshold_offset` must be > 0 with threshold_mode='fixed', "
                 f"got {self.threshold_init} + {self.threshold_offset}."
             )
+        if self.surrogate not in SURROGATES:
+            raise ValueError(f"`surrogate` must be one of {sorted(SURROGATES)}, got {self.surrogate!r}.")
         if not self.surrogate_window > 0.0:
             raise ValueError(f"`surrogate_window` must be > 0, got {self.surrogate_window}.")
+        if self.surrogate_alpha is not None and not self.surrogate_alpha > 0.0:
+            raise ValueError(f"`surrogate_alpha` must be > 0 or None, got {self.surrogate_alpha}.")
+        if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
+            raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
         for dim in self.down_dims:
             if dim % self.n_groups != 0:
                 raise ValueError(

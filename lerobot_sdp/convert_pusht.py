@@ -20,8 +20,6 @@ The dataset is written to a temporary folder beside ``root`` and moved into plac
 complete, so an error never leaves a half-written dataset.
 """
 
-from __future__ import annotations
-
 import argparse
 import shutil
 import tempfile

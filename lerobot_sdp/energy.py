@@ -26,8 +26,6 @@ ANN baseline, so it is reported as its own share).
         --dataset.repo_id=local/pusht_keypoints --dataset.root=~/data/pusht_keypoints --n-batches 2
 """
 
-from __future__ import annotations
-
 import argparse
 import json
 from dataclasses import asdict, dataclass, field

@@ -4,16 +4,16 @@ Everything but the denoiser is LeRobot's ``DiffusionPolicy``: observation encode
 DDIM noise scheduler, loss, sampling loop, observation and action queues. What SDP adds:
 
 * ``diffusion.unet`` is a :class:`~lerobot_sdp.spiking_unet.SpikingConditionalUnet1d`;
-* ``forward`` also returns spiking diagnostics (mean firing rate; min/mean/max LIF
-  threshold), which ``lerobot-train`` logs next to the loss;
+* ``forward`` also returns spiking diagnostics (mean firing rate; the range and the
+  per-layer spread of the LIF thresholds), which ``lerobot-train`` logs next to the loss;
+* ``get_optim_params`` puts the LCMT parameters in their own optimizer group
+  (``threshold_lr``, no weight decay);
 * observations with NaN or inf, and non-finite generated actions, raise instead of
   reaching a robot;
 * ``from_pretrained`` refuses checkpoints that are not ``"sdp"`` or whose weights do not
   fit the configured architecture, naming the missing and unexpected keys (LeRobot's own
   loader is ``strict=False`` and would run half-loaded).
 """
-
-from __future__ import annotations
 
 import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
@@ -52,12 +52,30 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         cond_dim = ann_unet.down_modules[0][0].cond_encoder[-1].in_features
         unet = SpikingConditionalUnet1d(config, global_cond_dim=cond_dim - config.diffusion_step_embed_dim)
         if config.compile_model:
-            unet = torch.compile(unet, mode=config.compile_mode)
+            # Module.compile compiles in place: unlike torch.compile(unet), it adds no
+            # `_orig_mod.` prefix to the state dict, so checkpoints load across compile settings.
+            unet.compile(mode=config.compile_mode)
         self.diffusion.unet = unet
 
     @property
     def spiking_unet(self) -> SpikingConditionalUnet1d:
-        return getattr(self.diffusion.unet, "_orig_mod", self.diffusion.unet)
+        return self.diffusion.unet
+
+    def get_optim_params(self) -> list[dict]:
+        """Two parameter groups: the network's weights, and the LCMT threshold parameters m.
+
+        m gets ``threshold_lr`` and no weight decay: decay would pull every m, so every
+        theta, towards 0 whatever the loss says, and a shared learning rate lets Adam move
+        all channels at the same (maximal) rate, which is drift rather than learning.
+        """
+        thresholds = [p for n, p in self.diffusion.named_parameters() if n.rsplit(".", 1)[-1] == "m"]
+        ids = {id(p) for p in thresholds}
+        weights = [p for p in self.diffusion.parameters() if id(p) not in ids]
+        groups = [{"params": weights}]
+        if thresholds:
+            lr = self.config.optimizer_lr if self.config.threshold_lr is None else self.config.threshold_lr
+            groups.append({"params": thresholds, "lr": lr, "weight_decay": 0.0})
+        return groups
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Training/validation loss, plus spiking diagnostics for ``lerobot-train``'s log."""
@@ -66,17 +84,25 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
 
     @torch.no_grad()
     def spiking_diagnostics(self) -> dict[str, float]:
-        """Mean firing rate of the last training forward and the LIF threshold range."""
+        """Mean firing rate of the last training forward, and how the LIF thresholds spread.
+
+        ``threshold_min/mean/max`` run over every channel of every layer; ``threshold_std`` is
+        the mean over layers of the across-channel std of theta (0 while LCMT has not made
+        channels differ), ``threshold_std_max`` the largest of them.
+        """
         lifs = [lif for _, lif in self.spiking_unet.lif_nodes()]
-        thresholds = torch.cat([lif.threshold for lif in lifs])
-        stats = torch.stack([thresholds.min(), thresholds.mean(), thresholds.max()])
+        per_layer = [lif.threshold for lif in lifs]
+        thresholds = torch.cat(per_layer)
+        layer_std = torch.stack([t.std(unbiased=False) for t in per_layer])
+        stats = [thresholds.min(), thresholds.mean(), thresholds.max(), layer_std.mean(), layer_std.max()]
         rates = [lif.firing_rate for lif in lifs if lif.firing_rate is not None]
         if rates:
-            stats = torch.cat([stats, torch.stack(rates).mean().view(1)])
-        values = stats.tolist()
-        out = {"threshold_min": values[0], "threshold_mean": values[1], "threshold_max": values[2]}
+            stats.append(torch.stack(rates).mean())
+        values = torch.stack(stats).tolist()  # one device sync for all of them
+        names = ["threshold_min", "threshold_mean", "threshold_max", "threshold_std", "threshold_std_max"]
+        out = dict(zip(names, values[:5], strict=True))
         if rates:
-            out["firing_rate"] = values[3]
+            out["firing_rate"] = values[5]
         return out
 
     @torch.no_grad()

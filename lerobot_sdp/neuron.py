@@ -10,8 +10,9 @@ with v[-1] = 0, so membrane state never outlives one forward call.
 
 Gradients (Eq. 6-11):
 
-* the Heaviside step H uses the rectangular surrogate of Eq. 7:
-  dS/dx = 1 for 0 <= x <= window (0.5 in the paper), else 0, with x = u - theta;
+* the Heaviside step H is replaced in backward by a surrogate derivative dS/dx, x = u - theta:
+  the paper's one-sided rectangle of Eq. 7 (dS/dx = 1 for 0 <= x <= 0.5), a symmetric
+  rectangle, a triangle, or spikingjelly's ATan and Sigmoid (:data:`SURROGATES`);
 * theta_c = m_c / sqrt(1 + m_c^2) (Eq. 9), so theta stays in (-1, 1);
 * dL/dm_c = sum_t dL/ds * dS/dtheta * dtheta/dm (Eq. 11) with
   dtheta/dm = 1 / ((1 + m^2) sqrt(1 + m^2)) (Eq. 10). Since x = u - theta,
@@ -20,43 +21,131 @@ Gradients (Eq. 6-11):
 Two implementations of the same maths live here:
 
 * :func:`lif_multistep_reference`: the plain per-step form, one autograd node per
-  charge/fire/reset, with :class:`RectangularSurrogateSpike` for H. It is the
+  charge/fire/reset, with :class:`SurrogateSpike` for H. It is the
   specification and is what the tests compare against.
 * :class:`FusedLIFFunction`: one autograd node for the whole T_S loop. Forward runs the
   loop without building a graph; backward runs backpropagation through time by hand.
   Same gradients (checked by the tests), a fraction of the Python and autograd work.
 """
 
-from __future__ import annotations
-
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 
-class RectangularSurrogateSpike(torch.autograd.Function):
-    """Heaviside spike H(x) with the rectangular surrogate gradient of Eq. 7.
+@dataclass(frozen=True)
+class Surrogate:
+    """The surrogate derivative dS/dx that stands in for the Heaviside step's in backward.
+
+    Every surrogate keeps the forward pass exact (s = H(x) = 1[x >= 0]); only the gradient
+    differs. Subclasses implement :meth:`derivative`; they are frozen dataclasses, so a
+    surrogate is a hashable constant that autograd nodes and ``torch.compile`` can hold.
+    """
+
+    def derivative(self, x: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def spike(self, x: Tensor) -> Tensor:
+        """H(x) with this surrogate's gradient."""
+        return SurrogateSpike.apply(x, self)
+
+
+@dataclass(frozen=True)
+class OneSidedRectangle(Surrogate):
+    """The paper's Eq. 7: dS/dx = 1 for 0 <= x <= window (0.5), else 0.
+
+    Only neurons that fired, by at most ``window``, get gradient: a neuron below threshold
+    gets none, so a silent channel never learns to fire.
+    """
+
+    window: float = 0.5
+
+    def derivative(self, x: Tensor) -> Tensor:
+        return ((x >= 0) & (x <= self.window)).to(x.dtype)
+
+
+@dataclass(frozen=True)
+class Rectangle(Surrogate):
+    """Eq. 7's window centred on the threshold: dS/dx = 1 for |x| <= window / 2."""
+
+    window: float = 0.5
+
+    def derivative(self, x: Tensor) -> Tensor:
+        return (x.abs() <= self.window / 2).to(x.dtype)
+
+
+@dataclass(frozen=True)
+class Triangle(Surrogate):
+    """dS/dx = max(0, 1 - |x| / window): peak 1 at the threshold, zero beyond +/- window."""
+
+    window: float = 0.5
+
+    def derivative(self, x: Tensor) -> Tensor:
+        return (1 - x.abs() / self.window).clamp_min(0)
+
+
+@dataclass(frozen=True)
+class ATan(Surrogate):
+    """spikingjelly's ``surrogate.ATan``: S = arctan(pi/2 alpha x) / pi + 1/2, so
+    dS/dx = (alpha / 2) / (1 + (pi/2 alpha x)^2). Non-zero everywhere: no neuron is ever cut
+    off from the gradient, however far it is from its threshold."""
+
+    alpha: float = 2.0
+
+    def derivative(self, x: Tensor) -> Tensor:
+        return (self.alpha / 2) / (1 + (math.pi / 2 * self.alpha * x).square())
+
+
+@dataclass(frozen=True)
+class Sigmoid(Surrogate):
+    """spikingjelly's ``surrogate.Sigmoid``: S = sigmoid(alpha x), dS/dx = alpha S (1 - S)."""
+
+    alpha: float = 4.0
+
+    def derivative(self, x: Tensor) -> Tensor:
+        sg = torch.sigmoid(self.alpha * x)
+        return self.alpha * sg * (1 - sg)
+
+
+# name -> (class, which of ``window`` / ``alpha`` sets its width)
+SURROGATES: dict[str, tuple[type[Surrogate], str]] = {
+    "rect": (OneSidedRectangle, "window"),
+    "rect_symmetric": (Rectangle, "window"),
+    "triangle": (Triangle, "window"),
+    "atan": (ATan, "alpha"),
+    "sigmoid": (Sigmoid, "alpha"),
+}
+
+
+def make_surrogate(name: str, window: float = 0.5, alpha: float | None = None) -> Surrogate:
+    """The surrogate called ``name``; ``alpha=None`` takes spikingjelly's default for it."""
+    if name not in SURROGATES:
+        raise ValueError(f"surrogate must be one of {sorted(SURROGATES)}, got {name!r}")
+    cls, width = SURROGATES[name]
+    if width == "window":
+        return cls(window=float(window))
+    return cls() if alpha is None else cls(alpha=float(alpha))
+
+
+class SurrogateSpike(torch.autograd.Function):
+    """Heaviside spike H(x) with a surrogate gradient.
 
     forward:  s = 1[x >= 0]
-    backward: ds/dx = 1 for 0 <= x <= window, else 0
+    backward: ds/dx = surrogate.derivative(x)
     """
 
     @staticmethod
-    def forward(ctx, x: Tensor, window: float) -> Tensor:
+    def forward(ctx, x: Tensor, surrogate: Surrogate) -> Tensor:
         ctx.save_for_backward(x)
-        ctx.window = window
+        ctx.surrogate = surrogate
         return (x >= 0).to(x.dtype)
 
     @staticmethod
     def backward(ctx, grad_spike: Tensor):
         (x,) = ctx.saved_tensors
-        return grad_spike * surrogate_window(x, ctx.window), None
-
-
-def surrogate_window(x: Tensor, window: float) -> Tensor:
-    """Eq. 7: 1 where 0 <= x <= window, else 0 (same dtype as x)."""
-    return ((x >= 0) & (x <= window)).to(x.dtype)
+        return grad_spike * ctx.surrogate.derivative(x), None
 
 
 def threshold_from_m(m: Tensor) -> Tensor:
@@ -76,14 +165,14 @@ def _channel_view(theta: Tensor, ndim: int) -> Tensor:
     return theta.view(1, 1, -1, *([1] * (ndim - 3)))
 
 
-def lif_multistep_reference(x_seq: Tensor, theta: Tensor, tau: float, window: float) -> Tensor:
+def lif_multistep_reference(x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate) -> Tensor:
     """Plain multi-step LIF: x_seq (T, N, C, ...) float currents -> (T, N, C, ...) spikes."""
     theta = _channel_view(theta, x_seq.ndim)[0]
     v = torch.zeros_like(x_seq[0])
     spikes = []
     for x in x_seq:
         u = tau * v + x  # charge
-        s = RectangularSurrogateSpike.apply(u - theta, window)  # fire
+        s = surrogate.spike(u - theta)  # fire
         v = u * (1 - s)  # reset
         spikes.append(s)
     return torch.stack(spikes)
@@ -120,18 +209,18 @@ class FusedLIFFunction(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x_seq: Tensor, theta: Tensor, tau: float, window: float) -> Tensor:
+    def forward(ctx, x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate) -> Tensor:
         u_seq = torch.empty_like(x_seq)
         s_seq = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], tau, u_seq)
         ctx.save_for_backward(u_seq, s_seq, theta)
-        ctx.tau, ctx.window = tau, window
+        ctx.tau, ctx.surrogate = tau, surrogate
         return s_seq
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         u_seq, s_seq, theta = ctx.saved_tensors
         tau = ctx.tau
-        surrogate = surrogate_window(u_seq - _channel_view(theta, u_seq.ndim), ctx.window)
+        surrogate = ctx.surrogate.derivative(u_seq - _channel_view(theta, u_seq.ndim))
         not_fired = 1 - s_seq
         grad_x = torch.empty_like(u_seq)
         grad_s = torch.empty_like(u_seq)
@@ -161,7 +250,8 @@ class LIFNode(nn.Module):
             for every channel, the SDDPM-style baseline of the paper's Table II.
         threshold_init: initial (lcmt) or constant (fixed) threshold.
         threshold_offset: added to the fixed threshold (Table II's +/-0.001 ... 0.003).
-        surrogate_window: width of the rectangular surrogate window of Eq. 7.
+        surrogate: the surrogate derivative of H (a :class:`Surrogate`, or a name in
+            :data:`SURROGATES` with its default width).
         fused: use :class:`FusedLIFFunction` (default) rather than the plain reference loop.
     """
 
@@ -172,7 +262,7 @@ class LIFNode(nn.Module):
         threshold_mode: str = "lcmt",
         threshold_init: float = 0.5,
         threshold_offset: float = 0.0,
-        surrogate_window: float = 0.5,
+        surrogate: Surrogate | str = "atan",
         fused: bool = True,
     ):
         super().__init__()
@@ -181,7 +271,7 @@ class LIFNode(nn.Module):
         self.channels = channels
         self.tau = float(tau)
         self.threshold_mode = threshold_mode
-        self.surrogate_window = float(surrogate_window)
+        self.surrogate = make_surrogate(surrogate) if isinstance(surrogate, str) else surrogate
         self.fused = fused
         self.firing_rate: Tensor | None = None  # mean spike rate of the last training forward
         if threshold_mode == "lcmt":
@@ -203,9 +293,9 @@ class LIFNode(nn.Module):
             raise ValueError(f"LIFNode expects {self.channels} channels on dim 2, got shape {tuple(x_seq.shape)}")
         theta = self.threshold
         if not self.fused:
-            spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate_window)
+            spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate)
         elif torch.is_grad_enabled() and (x_seq.requires_grad or theta.requires_grad):
-            spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate_window)
+            spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate)
         else:  # inference: no graph, no stored potentials
             spikes = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], self.tau)
         if self.training:  # for the training log; inference skips the extra reduction
@@ -213,4 +303,4 @@ class LIFNode(nn.Module):
         return spikes
 
     def extra_repr(self) -> str:
-        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}"
+        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, surrogate={self.surrogate}"

@@ -5,8 +5,6 @@ by default, see ``SpikingDiffusionConfig.normalization_mapping``). Post: unnorma
 actions, move to CPU.
 """
 
-from __future__ import annotations
-
 from typing import Any
 
 import torch

@@ -14,13 +14,15 @@ Residuals follow the paper's Fig. 3(c): the sum is taken on float conv outputs b
 LIF node, never on two spike tensors (Fig. 3(b), which would give ternary values).
 """
 
-from __future__ import annotations
-
 import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
 
-from lerobot_sdp.neuron import LIFNode
+from lerobot_sdp.neuron import LIFNode, make_surrogate
+
+
+# conv2's GroupNorm gain at init (SpikingConditionalResidualBlock1d), measured in benchmarks/ablation.py
+RESIDUAL_BRANCH_INIT_GAIN = 0.1
 
 
 def fold_time(x: Tensor) -> Tensor:
@@ -40,7 +42,7 @@ def make_lif(channels: int, config) -> LIFNode:
         threshold_mode=config.threshold_mode,
         threshold_init=config.threshold_init,
         threshold_offset=config.threshold_offset,
-        surrogate_window=config.surrogate_window,
+        surrogate=make_surrogate(config.surrogate, config.surrogate_window, config.surrogate_alpha),
     )
 
 
@@ -64,13 +66,15 @@ class SpikingConditionalResidualBlock1d(nn.Module):
     The residual is the block input through a 1x1 conv and GN (identity when the channel
     count does not change), added to conv2's float output before the final LIF (Fig. 3(c)).
 
-    Two initialisation choices keep the deep binary network trainable (``benchmarks/
-    trainability.py``: fitting one Push-T-shaped batch for 60 Adam steps, a small SDP ends at
-    loss 1.007 without them and 0.898 with them; the ANN at 0.057):
-    FiLM scales as (1 + scale), so conv1's path starts open rather than multiplied by ~0
-    (an ANN recovers from that, a silent LIF layer gets no surrogate gradient); and conv2's
-    GroupNorm starts with zero gain, so each block starts as LIF(residual(x)), which passes
-    the input spikes through unchanged when the residual is the identity.
+    Two initialisation choices, not in the paper, keep the deep binary network trainable
+    (``benchmarks/ablation.py``, README "What makes SDP train"): FiLM scales as (1 + scale),
+    so conv1's path starts open rather than multiplied by ~0 (an ANN recovers from that, a
+    silent LIF layer does not); and conv2's GroupNorm starts at a small gain
+    (:data:`RESIDUAL_BRANCH_INIT_GAIN`), so each block starts close to LIF(residual(x)).
+    The gain must not be 0: the output LIF would then see u in {0, 1} only, and a compact
+    surrogate window that covers neither 0 - theta nor 1 - theta (Eq. 7's for theta < 0.5)
+    freezes the whole block for good; 0 also cuts the first backward pass off from conv1,
+    FiLM and conv2. PyTorch's default gain 1 trains worse.
     """
 
     def __init__(self, in_channels: int, out_channels: int, cond_dim: int, config):
@@ -85,7 +89,7 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         self.lif1 = make_lif(out_channels, config)
         self.conv2 = nn.Conv1d(out_channels, out_channels, k, padding=k // 2)
         self.norm2 = nn.GroupNorm(config.n_groups, out_channels)
-        nn.init.zeros_(self.norm2.weight)
+        nn.init.constant_(self.norm2.weight, RESIDUAL_BRANCH_INIT_GAIN)
         self.residual_conv = (
             nn.Sequential(nn.Conv1d(in_channels, out_channels, 1), nn.GroupNorm(config.n_groups, out_channels))
             if in_channels != out_channels

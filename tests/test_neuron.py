@@ -6,11 +6,18 @@ import pytest
 import torch
 
 from lerobot_sdp.neuron import (
+    SURROGATES,
+    ATan,
     FusedLIFFunction,
     LIFNode,
-    RectangularSurrogateSpike,
+    OneSidedRectangle,
+    Rectangle,
+    Sigmoid,
+    SurrogateSpike,
+    Triangle,
     lif_multistep_reference,
     m_from_threshold,
+    make_surrogate,
     threshold_from_m,
 )
 
@@ -39,18 +46,57 @@ def test_lif_without_reset_would_fire_differently():
     assert lif(_seq([0.4, 0.4])).flatten().tolist() == [0, 1]  # 0.1 + 0.4 >= 0.5
 
 
+def _spike_grad(surrogate, values, upstream=1.0):
+    x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
+    s = SurrogateSpike.apply(x, surrogate)
+    s.backward(torch.full_like(x, upstream))
+    return s.detach().tolist(), x.grad.tolist()
+
+
 def test_surrogate_forward_is_heaviside_and_backward_is_eq7_window():
-    x = torch.tensor([-0.1, 0.0, 0.25, 0.5, 0.51, 2.0], requires_grad=True)
-    s = RectangularSurrogateSpike.apply(x, 0.5)
-    assert s.tolist() == [0, 1, 1, 1, 1, 1]
-    s.backward(torch.full_like(x, 3.0))
-    assert x.grad.tolist() == [0, 3, 3, 3, 0, 0]
+    s, grad = _spike_grad(OneSidedRectangle(0.5), [-0.1, 0.0, 0.25, 0.5, 0.51, 2.0], upstream=3.0)
+    assert s == [0, 1, 1, 1, 1, 1]
+    assert grad == [0, 3, 3, 3, 0, 0]
 
 
-def test_surrogate_window_is_configurable():
-    x = torch.tensor([0.2, 0.3], requires_grad=True)
-    RectangularSurrogateSpike.apply(x, 0.25).sum().backward()
-    assert x.grad.tolist() == [1, 0]
+def test_eq7_window_is_configurable():
+    assert _spike_grad(OneSidedRectangle(0.25), [0.2, 0.3])[1] == [1, 0]
+
+
+def test_symmetric_rectangle_and_triangle_are_centred_on_the_threshold():
+    x = [-0.3, -0.25, -0.1, 0.0, 0.1, 0.25, 0.3]
+    assert _spike_grad(Rectangle(0.5), x)[1] == [0, 1, 1, 1, 1, 1, 0]
+    assert _spike_grad(Triangle(0.5), x)[1] == pytest.approx([0.4, 0.5, 0.8, 1.0, 0.8, 0.5, 0.4])
+    assert _spike_grad(Triangle(0.5), [-0.6, 0.5, 0.7])[1] == [0, 0, 0]
+
+
+@pytest.mark.parametrize(
+    "surrogate, primitive",
+    [  # spikingjelly's smooth stand-ins for H, whose derivatives the surrogates must be
+        (ATan(2.0), lambda x: torch.atan(math.pi / 2 * 2.0 * x) / math.pi + 0.5),
+        (ATan(5.0), lambda x: torch.atan(math.pi / 2 * 5.0 * x) / math.pi + 0.5),
+        (Sigmoid(4.0), lambda x: torch.sigmoid(4.0 * x)),
+        (Sigmoid(1.5), lambda x: torch.sigmoid(1.5 * x)),
+    ],
+)
+def test_smooth_surrogates_are_derivatives_of_spikingjelly_primitives(surrogate, primitive):
+    x = torch.linspace(-3, 3, 121, dtype=torch.float64)
+    xp = x.clone().requires_grad_()
+    primitive(xp).sum().backward()
+    s, grad = _spike_grad(surrogate, x.tolist())
+    assert s == (x >= 0).double().tolist()  # forward stays the exact Heaviside
+    assert torch.allclose(torch.tensor(grad, dtype=torch.float64), xp.grad)
+    assert min(grad) > 0  # no input is cut off from the gradient
+
+
+def test_make_surrogate_names_and_defaults():
+    assert set(SURROGATES) == {"rect", "rect_symmetric", "triangle", "atan", "sigmoid"}
+    assert make_surrogate("rect") == OneSidedRectangle(0.5)
+    assert make_surrogate("triangle", window=0.3) == Triangle(0.3)
+    assert make_surrogate("atan") == ATan(2.0) and make_surrogate("sigmoid") == Sigmoid(4.0)
+    assert make_surrogate("atan", alpha=3.0) == ATan(3.0)
+    with pytest.raises(ValueError, match="surrogate must be one of"):
+        make_surrogate("erf")
 
 
 def test_threshold_parametrisation_eq9_stays_in_open_interval():
@@ -69,14 +115,15 @@ def test_threshold_init_sets_every_channel():
     assert lif.m.shape == (7,)
 
 
-def test_dl_dm_matches_eq11():
+@pytest.mark.parametrize("surrogate", [OneSidedRectangle(0.5), ATan(2.0)], ids=["eq7", "atan"])
+def test_dl_dm_matches_eq11(surrogate):
     # tau = 0 removes the membrane memory and the reset path, so autograd's dL/dm must be
     # exactly Eq. 11: sum_t dL/ds * (-S'(u - theta)) * 1 / ((1 + m^2) sqrt(1 + m^2)),
     # summed over every position of the channel.
     torch.manual_seed(0)
     T, N, C, L = 4, 3, 5, 6
     for fused in (True, False):
-        lif = LIFNode(C, tau=0.0, threshold_init=0.4, fused=fused).double()
+        lif = LIFNode(C, tau=0.0, threshold_init=0.4, surrogate=surrogate, fused=fused).double()
         with torch.no_grad():
             lif.m.copy_(torch.randn(C, dtype=torch.float64))
         x = torch.rand(T, N, C, L, dtype=torch.float64) * 1.5 - 0.25
@@ -85,15 +132,16 @@ def test_dl_dm_matches_eq11():
         m = lif.m.detach()
         theta = m / torch.sqrt(1 + m**2)
         z = x - theta.view(1, 1, C, 1)
-        surrogate = ((z >= 0) & (z <= 0.5)).double()
+        dS = surrogate.derivative(z)
         dtheta_dm = 1 / ((1 + m**2) * torch.sqrt(1 + m**2))
-        expected = -(w * surrogate).sum(dim=(0, 1, 3)) * dtheta_dm
+        expected = -(w * dS).sum(dim=(0, 1, 3)) * dtheta_dm
         assert torch.allclose(lif.m.grad, expected), fused
         assert lif.m.grad.abs().sum() > 0  # the test data exercises the window
 
 
+@pytest.mark.parametrize("surrogate", [make_surrogate(name) for name in SURROGATES], ids=list(SURROGATES))
 @pytest.mark.parametrize("tau", [0.25, 0.9])
-def test_fused_gradients_identical_to_reference(tau):
+def test_fused_gradients_identical_to_reference(tau, surrogate):
     torch.manual_seed(1)
     T, N, C, L = 4, 2, 6, 8
     x = torch.randn(T, N, C, L, dtype=torch.float64) * 0.6 + 0.3
@@ -101,8 +149,8 @@ def test_fused_gradients_identical_to_reference(tau):
     g = torch.randn(T, N, C, L, dtype=torch.float64)
     grads = []
     for fn in (
-        lambda x, th: FusedLIFFunction.apply(x, th, tau, 0.5),
-        lambda x, th: lif_multistep_reference(x, th, tau, 0.5),
+        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate),
+        lambda x, th: lif_multistep_reference(x, th, tau, surrogate),
     ):
         xi = x.clone().requires_grad_()
         mi = m.clone().requires_grad_()

@@ -1,6 +1,7 @@
 """SDP through LeRobot's policy API: config validation, queues, save/load, Hub, bad input."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -41,9 +42,11 @@ def test_defaults_are_the_pusht_lowdim_recipe():
     assert tuple(cfg.down_dims) == (256, 512, 1024)
     assert (cfg.kernel_size, cfg.n_groups, cfg.diffusion_step_embed_dim) == (5, 8, 256)
     assert (cfg.noise_scheduler_type, cfg.num_train_timesteps) == ("DDPM", 100)
-    assert cfg.beta_schedule == "squaredcos_cap_v2" and cfg.prediction_type == "epsilon" and cfg.clip_sample
+    assert cfg.beta_schedule == "squaredcos_cap_v2" and cfg.clip_sample
+    # SDP's own training defaults (README "What makes SDP train")
+    assert (cfg.prediction_type, cfg.optimizer_lr, cfg.threshold_lr) == ("sample", 1e-3, None)
     assert cfg.snn_timesteps == 4 and cfg.lif_tau == 0.25 and cfg.threshold_mode == "lcmt"
-    assert cfg.threshold_init == 0.5 and cfg.surrogate_window == 0.5
+    assert cfg.threshold_init == 0.5 and cfg.surrogate == "atan" and cfg.surrogate_alpha is None
     assert cfg.normalization_mapping["ENV"].value == "MIN_MAX"
     assert cfg.pretrained_backbone_weights is None
 
@@ -56,7 +59,10 @@ def test_defaults_are_the_pusht_lowdim_recipe():
         ("threshold_mode", "adaptive", "threshold_mode"),
         ("threshold_init", 1.0, r"threshold_init.*\(-1, 1\)"),
         ("threshold_offset", 0.001, "threshold_offset"),
+        ("surrogate", "erf", "surrogate"),
         ("surrogate_window", 0.0, "surrogate_window"),
+        ("surrogate_alpha", -1.0, "surrogate_alpha"),
+        ("threshold_lr", -1e-3, "threshold_lr"),
         ("down_dims", (30, 64, 128), "n_groups"),
         ("n_action_steps", 16, "n_action_steps"),
     ],
@@ -102,10 +108,54 @@ def test_training_forward_logs_spiking_diagnostics():
     loss, info = policy.forward(pusht_batch())
     loss.backward()
     assert torch.isfinite(loss)
-    assert set(info) == {"firing_rate", "threshold_min", "threshold_mean", "threshold_max"}
+    assert set(info) == {
+        "firing_rate", "threshold_min", "threshold_mean", "threshold_max", "threshold_std", "threshold_std_max"
+    }
     assert 0.0 < info["firing_rate"] < 1.0
     assert info["threshold_min"] == pytest.approx(0.5) == info["threshold_max"]
+    assert info["threshold_std"] == 0.0 == info["threshold_std_max"]  # every channel starts at 0.5
     assert all(isinstance(v, float) for v in info.values())
+    lif = policy.spiking_unet.down_modules[0][0].lif1
+    with torch.no_grad():
+        lif.m[:2] = torch.tensor([-1.0, 1.0])  # this layer's theta now spans -0.707 .. 0.707
+    info = policy.spiking_diagnostics()
+    assert info["threshold_min"] == pytest.approx(-2**-0.5) and info["threshold_max"] == pytest.approx(2**-0.5)
+    assert info["threshold_std_max"] == pytest.approx(lif.threshold.std(unbiased=False).item())
+    n_layers = len(policy.spiking_unet.lif_nodes())
+    assert info["threshold_std"] == pytest.approx(info["threshold_std_max"] / n_layers)
+
+
+def test_thresholds_get_their_own_optimizer_group_without_weight_decay():
+    policy = _policy(optimizer_lr=1e-3, threshold_lr=5e-3, optimizer_weight_decay=1e-2)
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    weights, thresholds = optimizer.param_groups
+    n_lif = len(policy.spiking_unet.lif_nodes())
+    assert len(thresholds["params"]) == n_lif
+    assert all(p.shape == lif.m.shape for p, (_, lif) in zip(thresholds["params"], policy.spiking_unet.lif_nodes()))
+    assert (thresholds["lr"], thresholds["weight_decay"]) == (5e-3, 0.0)
+    assert (weights["lr"], weights["weight_decay"]) == (1e-3, 1e-2)
+    every = {id(p) for p in policy.diffusion.parameters()}
+    grouped = [id(p) for g in optimizer.param_groups for p in g["params"]]
+    assert sorted(grouped) == sorted(every)  # each parameter exactly once
+    # threshold_lr=None follows optimizer_lr; the fixed-threshold mode has nothing to learn
+    assert _policy(optimizer_lr=2e-3).get_optim_params()[1]["lr"] == 2e-3
+    assert len(_policy(threshold_mode="fixed").get_optim_params()) == 1
+
+
+def test_lcmt_thresholds_spread_across_channels_when_trained():
+    """LCMT must give channels different thresholds, not move them all by the same amount."""
+    policy = _policy(optimizer_lr=1e-3, threshold_lr=1e-2)
+    policy.train()
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    for step in range(5):
+        loss, _ = policy.forward(pusht_batch(16, seed=step))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    info = policy.spiking_diagnostics()
+    spread = [lif.threshold.std().item() for _, lif in policy.spiking_unet.lif_nodes()]
+    assert min(spread) > 1e-3, spread  # every layer, not only some
+    assert info["threshold_std"] > 1e-3
 
 
 def test_same_noise_same_actions_twice():
@@ -219,3 +269,49 @@ def test_weights_of_another_size_are_refused(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(ValueError, match="do not fit"):
         SpikingDiffusionPolicy.from_pretrained(tmp_path)
+
+
+def test_policy_init_annotation_is_the_config_class():
+    """LeRobot's generic policy tests call issubclass on this annotation (no postponed annotations)."""
+    import inspect
+
+    annotation = inspect.signature(SpikingDiffusionPolicy.__init__).parameters["config"].annotation
+    assert annotation is SpikingDiffusionConfig and issubclass(annotation, PreTrainedConfig)
+
+
+@pytest.mark.parametrize("horizon, n_action_steps, n_obs_steps, expected", [(16, 8, 2, 7), (32, 8, 2, 23), (16, 4, 1, 12)])
+def test_drop_n_last_frames_follows_the_horizon(horizon, n_action_steps, n_obs_steps, expected):
+    cfg = small_config(horizon=horizon, n_action_steps=n_action_steps, n_obs_steps=n_obs_steps)
+    assert cfg.drop_n_last_frames == expected
+    assert small_config(drop_n_last_frames=3).drop_n_last_frames == 3  # an explicit value is kept
+
+
+RECIPES = sorted((Path(__file__).parents[1] / "configs").glob("*.json"))
+
+
+@pytest.mark.parametrize("recipe", RECIPES, ids=[r.name for r in RECIPES])
+def test_recipes_decode_and_leave_the_device_to_lerobot(recipe, monkeypatch):
+    """No recipe pins a device: LeRobot picks CUDA when there is one (here: patched in)."""
+    import draccus
+    from lerobot.configs import policies
+
+    section = json.loads(recipe.read_text())["policy"]
+    assert "device" not in section
+    monkeypatch.setattr(policies, "auto_select_torch_device", lambda: torch.device("cuda"))
+    monkeypatch.setattr(policies, "is_torch_device_available", lambda device: device == "cuda")
+    config = draccus.decode(PreTrainedConfig, section)
+    assert config.device == "cuda"
+    assert config.type in ("sdp", "diffusion") and config.normalization_mapping["ENV"].value == "MIN_MAX"
+
+
+def test_checkpoints_load_across_compile_settings(tmp_path):
+    """compile_model must not rename weights (torch.compile's wrapper adds `_orig_mod.`)."""
+    compiled = _policy(compile_model=True)
+    assert not [k for k in compiled.state_dict() if "_orig_mod" in k]
+    assert compiled.state_dict().keys() == _policy().state_dict().keys()
+    compiled.save_pretrained(tmp_path / "compiled")
+    plain = SpikingDiffusionPolicy.from_pretrained(tmp_path / "compiled", config=small_config())
+    for key, value in compiled.state_dict().items():
+        assert torch.equal(plain.state_dict()[key], value), key
+    _policy().save_pretrained(tmp_path / "plain")
+    SpikingDiffusionPolicy.from_pretrained(tmp_path / "plain", config=small_config(compile_model=True))

@@ -1,10 +1,12 @@
 """Structure of the spiking U-Net: binary spikes between blocks, Fig. 3(c) residuals, state isolation."""
 
+import pytest
 import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d
 from torch import nn
 
-from lerobot_sdp.neuron import LIFNode
+from lerobot_sdp import SpikingDiffusionPolicy
+from lerobot_sdp.neuron import SURROGATES
 from lerobot_sdp.spiking_unet import (
     ConvNormLIF,
     SpikingConditionalResidualBlock1d,
@@ -12,7 +14,7 @@ from lerobot_sdp.spiking_unet import (
     TemporalDecodingBlock,
 )
 
-from .conftest import small_config
+from .conftest import pusht_batch, small_config
 
 GLOBAL_COND = 2 * (2 + 16)
 
@@ -66,7 +68,7 @@ def test_every_conv_but_the_encoding_conv_sees_only_spikes():
 
 def test_blocks_pass_binary_spikes_and_residual_sum_is_float_before_lif():
     unet, config = _unet()
-    for module in unet.modules():  # conv2's GN starts at zero gain; give it a trained-like one
+    for module in unet.modules():  # conv2's GN starts at a small gain; give it a trained-like one
         if isinstance(module, SpikingConditionalResidualBlock1d):
             nn.init.normal_(module.norm2.weight)
     block_outputs, lif_inputs = [], []
@@ -115,13 +117,6 @@ def test_batch_items_do_not_interact():
     assert torch.allclose(full[2:3], alone, atol=1e-5)
 
 
-def test_identity_residual_blocks_start_as_spike_pass_through():
-    unet, config = _unet()
-    block = unet.down_modules[0][1]  # C0 -> C0: identity residual
-    spikes = (torch.rand(config.snn_timesteps, 3, 32, 16) > 0.6).float()
-    assert torch.equal(block(spikes, torch.randn(3, block.cond_encoder[1].in_features)), spikes)
-
-
 def test_decoding_block_starts_as_mean_over_timesteps():
     dec = TemporalDecodingBlock(8, 2, snn_timesteps=4)
     spikes = (torch.rand(4, 3, 8, 16) > 0.5).float()
@@ -129,11 +124,44 @@ def test_decoding_block_starts_as_mean_over_timesteps():
     assert torch.allclose(dec(spikes), expected, atol=1e-6)
 
 
+def _frozen_tensors(policy, steps=3):
+    """Names of U-Net parameters whose gradient is exactly zero after ``steps`` Adam steps."""
+    policy.train()
+    optimizer = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
+    for step in range(steps + 1):
+        optimizer.zero_grad()
+        loss, _ = policy.forward(pusht_batch(16, seed=step))
+        loss.backward()
+        if step < steps:
+            optimizer.step()
+    return [n for n, p in policy.spiking_unet.named_parameters() if p.grad is None or not p.grad.any()]
+
+
+THRESHOLDS = [  # (mode, init, offset): LCMT inits across (0, 1) and Table II's fixed offsets
+    ("lcmt", 0.05, 0.0), ("lcmt", 0.3, 0.0), ("lcmt", 0.7, 0.0), ("lcmt", 0.95, 0.0),
+    ("fixed", 0.5, -0.003), ("fixed", 0.3, 0.003),
+]
+
+
+@pytest.mark.parametrize("surrogate", list(SURROGATES))
+@pytest.mark.parametrize("mode, init, offset", THRESHOLDS, ids=[f"{m}-{i}{o:+}" for m, i, o in THRESHOLDS])
+def test_no_block_is_frozen(surrogate, mode, init, offset):
+    """Every conv, GroupNorm, FiLM and threshold tensor of every block keeps a non-zero gradient.
+
+    With Eq. 7's one-sided window, a zero-gain conv2 GroupNorm and an identity residual, a block's
+    output LIF sees u in {0, 1} only: for theta < 0.5 both u - theta = -theta and 1 - theta lie
+    outside [0, 0.5], and the whole block gets exactly zero gradient for good.
+    """
+    torch.manual_seed(0)
+    policy = SpikingDiffusionPolicy(
+        small_config(surrogate=surrogate, threshold_mode=mode, threshold_init=init, threshold_offset=offset)
+    )
+    assert _frozen_tensors(policy) == []
+
+
 def test_gradients_reach_every_parameter_including_thresholds():
     unet, _ = _unet()
     unet(*_inputs()).pow(2).mean().backward()
-    missing = [n for n, p in unet.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
-    assert missing == []
-    lifs = [lif for _, lif in unet.lif_nodes()]
-    assert all(isinstance(lif, LIFNode) for lif in lifs)
-    assert sum(bool(lif.m.grad.abs().sum() > 0) for lif in lifs) > len(lifs) // 2
+    dead = [n for n, p in unet.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or not p.grad.any()]
+    assert dead == []
+    assert all(lif.m.grad.abs().min() > 0 for _, lif in unet.lif_nodes())  # every channel's threshold
