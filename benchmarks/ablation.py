@@ -51,6 +51,8 @@ def _lr(lr: float) -> str:
 def variant(surrogate: str, lr: float, gain: float | None = 0.1, **overrides) -> tuple[str, tuple]:
     """(name, (policy type, config overrides, conv2 GroupNorm init gain)); surrogate "ann" is LeRobot's Diffusion."""
     extras = " ".join(f"{k}={v}" for k, v in overrides.items())
+    # epsilon unless a variant says otherwise (SDP's own default is sample): named only when not epsilon
+    overrides.setdefault("prediction_type", "epsilon")
     if surrogate == "ann":
         return f"ann lr{_lr(lr)} {extras}".strip(), ("ann", dict(optimizer_lr=lr, **overrides), None)
     name = f"{surrogate} lr{_lr(lr)} gain{gain:g} {extras}".strip()
@@ -200,24 +202,24 @@ def run_variant(name: str):
 
 def plot(results: list[dict], path: Path, title: str):
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     results = sorted(results, key=lambda r: r["action_mse"])
-    fig, (ax_bar, ax_curve) = plt.subplots(1, 2, figsize=(13, 0.32 * len(results) + 2))
+    fig, ax = plt.subplots(figsize=(10, 0.28 * len(results) + 1.5))
     colors = ["tab:gray" if r["policy"] == "ann" else "tab:orange" for r in results]
-    ax_bar.barh([r["name"] for r in results], [r["action_mse"] for r in results], color=colors)
-    ax_bar.invert_yaxis()
-    ax_bar.set_xlabel("held-out generated-action MSE (normalized, DDPM-100), lower is better")
-    for r in results:
-        ax_curve.plot([c["step"] for c in r["curve"]], [c["loss"] for c in r["curve"]],
-                      label=r["name"], color="tab:gray" if r["policy"] == "ann" else None, alpha=0.8)
-    ax_curve.set_yscale("log")
-    ax_curve.set_xlabel("step")
-    ax_curve.set_ylabel("training loss (own objective)")
-    ax_curve.legend(fontsize=6, ncol=2)
-    fig.suptitle(title)
+    values = [r["action_mse"] for r in results]
+    ax.barh([r["name"] for r in results], values, color=colors)
+    for i, v in enumerate(values):
+        ax.text(v * 1.03, i, f"{v:.3f}", va="center", fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax.set_xlabel("held-out generated-action MSE (normalized, DDPM-100; log scale, lower is better)")
+    ax.tick_params(axis="y", labelsize=7)
+    ax.set_title(title + "\ngray: LeRobot's Diffusion (ANN), orange: SDP", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
