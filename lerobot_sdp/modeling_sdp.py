@@ -64,9 +64,9 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
     def get_optim_params(self) -> list[dict]:
         """Two parameter groups: the network's weights, and the LCMT threshold parameters m.
 
-        m gets ``threshold_lr`` and no weight decay: decay would pull every m, so every
-        theta, towards 0 whatever the loss says, and a shared learning rate lets Adam move
-        all channels at the same (maximal) rate, which is drift rather than learning.
+        m gets ``threshold_lr`` (None: the weights' ``optimizer_lr``; 10x and 0.1x were no
+        better in ``benchmarks/ablation.py``) and no weight decay, which would pull every
+        theta towards 0 whatever the loss says.
         """
         thresholds = [p for n, p in self.diffusion.named_parameters() if n.rsplit(".", 1)[-1] == "m"]
         ids = {id(p) for p in thresholds}
