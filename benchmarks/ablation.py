@@ -28,11 +28,10 @@ import time
 from pathlib import Path
 
 import torch
-from lerobot.configs.types import NormalizationMode
+from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features
-from lerobot.configs.types import FeatureType
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.factory import make_pre_post_processors
@@ -120,10 +119,9 @@ def make_config(kind: str, features: dict, args, overrides: dict):
     return SpikingDiffusionConfig(**common, **overrides)
 
 
-def load_split(repo_id: str, root: str, config, episodes: list[int]) -> dict[str, torch.Tensor]:
+def load_split(meta: LeRobotDatasetMetadata, config, episodes: list[int]) -> dict[str, torch.Tensor]:
     """Every frame of ``episodes`` with its observation/action windows, normalized, in memory."""
-    meta = LeRobotDatasetMetadata(repo_id, root=root)
-    dataset = LeRobotDataset(repo_id, root=root, episodes=episodes,
+    dataset = LeRobotDataset(meta.repo_id, root=meta.root, episodes=episodes,
                              delta_timestamps=resolve_delta_timestamps(config, meta))
     preprocessor, _ = make_pre_post_processors(config, dataset_stats=meta.stats)
     keys = [*config.input_features, "action", "action_is_pad"]
@@ -162,7 +160,8 @@ def run_variant(name: str):
         loss, _ = policy.forward({k: v[idx] for k, v in train.items()})
         optimizer.zero_grad()
         loss.backward()
-        zero_grad_tensors = [n for n, p in policy.named_parameters() if p.grad is not None and not p.grad.any()]
+        if step == args.steps:  # one scan at the end, not a device sync per parameter every step
+            zero_grad_tensors = [n for n, p in policy.named_parameters() if p.grad is not None and not p.grad.any()]
         nn.utils.clip_grad_norm_(policy.parameters(), optimizer_config.grad_clip_norm)
         optimizer.step()
         scheduler.step()
@@ -248,8 +247,8 @@ def main():
     features = dataset_to_policy_features(meta.features)
     features = {k: f for k, f in features.items() if k in ("observation.state", "observation.environment_state", "action")}
     reference = make_config("sdp", features, args, {})
-    train = load_split(args.repo_id, args.root, reference, list(range(0, 196)))
-    held_out = load_split(args.repo_id, args.root, reference, list(range(196, meta.total_episodes)))
+    train = load_split(meta, reference, list(range(0, 196)))
+    held_out = load_split(meta, reference, list(range(196, meta.total_episodes)))
     print(f"{len(train['action'])} training frames, {len(held_out['action'])} held-out frames in memory")
     DATA.update(args=args, features=features, train=train, held_out=held_out)
     with mp.get_context("fork").Pool(args.jobs, maxtasksperchild=1) as pool:

@@ -68,7 +68,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         better in ``benchmarks/ablation.py``) and no weight decay, which would pull every
         theta towards 0 whatever the loss says.
         """
-        thresholds = [p for n, p in self.diffusion.named_parameters() if n.rsplit(".", 1)[-1] == "m"]
+        thresholds = [lif.m for _, lif in self.spiking_unet.lif_nodes() if lif.threshold_mode == "lcmt"]
         ids = {id(p) for p in thresholds}
         weights = [p for p in self.diffusion.parameters() if id(p) not in ids]
         groups = [{"params": weights}]
