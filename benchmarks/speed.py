@@ -9,6 +9,8 @@ same machine and in the same process, with medians over repeats:
 * the training step at batch 64: forward + backward + Adam step;
 * the action chunk at batch 1: ``predict_action_chunk`` with DDPM-100 and DDIM-10;
 * memory: tensors autograd saves for backward in one training step (CPU), and peak CUDA memory;
+  and the same with ``gradient_checkpointing`` for the ANN and SDP at T_S = 4 (``--memory-only``
+  measures just that, with no timings, so it may run while the machine is busy);
 
 for the ANN and for SDP at T_S in {1, 2, 4, 8}, and reports SDP / ANN ratios. It also times the
 plain (unfused, per-step autograd) LIF against the fused one, and the cost of the spiking
@@ -40,10 +42,11 @@ ACTION = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
 SIZES = {"default": ((256, 512, 1024), 256), "small": ((64, 128, 256), 128)}
 
 
-def make_policy(kind: str, dims, embed, device, snn_timesteps=4):
+def make_policy(kind: str, dims, embed, device, snn_timesteps=4, gradient_checkpointing=False):
     common = dict(
         input_features=dict(FEATURES), output_features=dict(ACTION), device=device, down_dims=dims,
         diffusion_step_embed_dim=embed, horizon=16, n_action_steps=8, n_obs_steps=2,
+        gradient_checkpointing=gradient_checkpointing,
     )
     torch.manual_seed(0)
     if kind == "ann":
@@ -185,6 +188,23 @@ def run(device, sizes, timesteps, repeats, ddpm_repeats, batch_size):
     return rows
 
 
+def checkpointing_memory(device, sizes, batch_size) -> list[dict]:
+    """Saved activations of one training step without and with ``gradient_checkpointing``
+    (ANN and SDP at T_S = 4): a count of bytes, not a timing, so it needs no idle machine."""
+    rows = []
+    for size in sizes:
+        dims, embed = SIZES[size]
+        batch = train_batch(batch_size, device)
+        for kind in ("ann", "sdp"):
+            row = {"device": device, "size": size, "policy": kind}
+            for gc in (False, True):
+                policy = make_policy(kind, dims, embed, device, 4, gradient_checkpointing=gc)
+                row["saved_activations_gc_mb" if gc else "saved_activations_mb"] = saved_activation_mb(policy, batch)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
 def table(rows) -> str:
     head = (f"{'device':<6} {'size':<8} {'policy':<7} {'T_S':>3} {'train s':>8} {'x ANN':>6} {'DDIM-10 s':>10} "
             f"{'x ANN':>6} {'DDPM-100 s':>10} {'x ANN':>6} {'saved MB':>9}")
@@ -214,15 +234,25 @@ def main():
     parser.add_argument("--ddpm-repeats", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--memory-only", action="store_true",
+                        help="only the gradient_checkpointing memory table (no timings: safe on a busy machine)")
     parser.add_argument("--output", type=Path, default=Path("outputs/speed/speed.json"))
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     sizes, timesteps, repeats = (["small"], [1, 4], 3) if args.quick else (["default", "small"], [1, 2, 4, 8], args.repeats)
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-    rows = []
+    rows, memory = [], []
     for device in devices:
-        rows += run(device, sizes, timesteps, repeats, min(args.ddpm_repeats, repeats), args.batch_size)
+        if not args.memory_only:
+            rows += run(device, sizes, timesteps, repeats, min(args.ddpm_repeats, repeats), args.batch_size)
+        memory += checkpointing_memory(device, sizes, args.batch_size)
+    for r in memory:
+        print(f"{r['device']} {r['size']} {r['policy']}: saved activations {r['saved_activations_mb']:.1f} MB, "
+              f"with gradient_checkpointing {r['saved_activations_gc_mb']:.1f} MB "
+              f"({100 * (1 - r['saved_activations_gc_mb'] / r['saved_activations_mb']):.0f}% less)")
+    if args.memory_only:
+        args.output = args.output.with_name(args.output.stem + "_memory.json")
     machine = {
         "cpu": platform.processor() or platform.machine(),
         "cpu_model": _cpu_model(),
@@ -230,9 +260,10 @@ def main():
         "torch": torch.__version__,
         "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
     }
-    print(table(rows))
+    if rows:
+        print(table(rows))
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
+    args.output.write_text(json.dumps({"machine": machine, "rows": rows, "gradient_checkpointing": memory}, indent=2))
     print(f"machine: {machine}\nwrote {args.output}")
 
 

@@ -7,7 +7,9 @@
 #   DATASET_ROOT=~/data/pusht_keypoints OUT=~/runs STEPS=3000 bash benchmarks/train_pusht_cpu_budget.sh
 #
 # RUNS picks a subset (default: "sdp ann sdp_fixed sdp_ts1 sdp_ts2 sdp_ts8"; also sdp_paper), SEED (1000)
-# the seed. The ANN recipe matches SDP's training choices (sample prediction, lr 1e-3).
+# the training seed. The ANN recipe matches SDP's training choices (sample prediction, lr 1e-3).
+# Each run is then evaluated with lerobot-eval: EVAL_EPISODES (50) Push-T episodes, DDPM-100, seed 1000,
+# written to "$OUT/$name.eval/eval_info.json" (EVAL_EPISODES=0 skips it).
 #
 # Convert the dataset first: lerobot-sdp-convert-pusht ZARR --root "$DATASET_ROOT".
 set -euo pipefail
@@ -17,6 +19,7 @@ OUT=${OUT:-outputs/pusht_cpu_budget}
 STEPS=${STEPS:-3000}
 SEED=${SEED:-1000}
 JOBS=${JOBS:-2}
+EVAL_EPISODES=${EVAL_EPISODES:-50}
 SAVE_FREQ=${SAVE_FREQ:-$((STEPS / 4))}
 export HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
@@ -28,6 +31,13 @@ run() {  # name config
     --batch_size=64 --steps="$STEPS" --save_freq="$SAVE_FREQ" --log_freq=100 --seed="$SEED" \
     --env_eval_freq=0 --num_workers=1 --output_dir="$OUT/$1" > "$OUT/$1.log" 2>&1
   echo "$1: $STEPS steps in $(( $(date +%s) - start )) s" | tee "$OUT/$1.wall_time"
+  [ "$EVAL_EPISODES" -gt 0 ] || return 0
+  lerobot-eval --policy.path="$OUT/$1/checkpoints/$(printf %06d "$STEPS")/pretrained_model" \
+    --env.type=pusht --env.obs_type=environment_state_agent_pos --eval.n_episodes="$EVAL_EPISODES" \
+    --eval.batch_size="$EVAL_EPISODES" --eval.use_async_envs=false --seed=1000 \
+    --output_dir="$OUT/$1.eval" > "$OUT/$1.eval.log" 2>&1
+  python -c "import json,sys; o=json.load(open(sys.argv[1]))['overall']; \
+print(f\"$1: coverage {o['avg_max_reward']:.3f}, success {o['pc_success']:.0f}%\")" "$OUT/$1.eval/eval_info.json"
 }
 declare -A CONFIG=(
   [sdp]=sdp_pusht_keypoints.json

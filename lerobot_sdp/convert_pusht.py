@@ -11,8 +11,9 @@ the block pose is set after ``reset(options={"reset_to_state": state})``):
     observation.state              (2,)  agent position (the env's ``agent_pos``)
     observation.environment_state  (16,) the 8 block keypoints gym-pusht computes at that state
     action                         (2,)  commanded agent target
-    next.reward                    (1,)  clip(coverage / 0.95, 0, 1) at that state, as gym-pusht's step
-    next.success                   (1,)  coverage > 0.95
+    next.reward                    (1,)  clip(coverage / 0.95, 0, 1) after the frame's action, from
+                                         gym-pusht's step from the replayed state, as lerobot-eval sees it
+    next.success                   (1,)  coverage > 0.95 after the action
     next.done                      (1,)  True on each episode's last frame
     observation.image              (96, 96, 3) from ``data/img`` (``--images``; stored as PNG frames)
 
@@ -21,6 +22,7 @@ complete, so an error never leaves a half-written dataset.
 """
 
 import argparse
+import contextlib
 import shutil
 import tempfile
 import time
@@ -67,7 +69,12 @@ def load_and_validate(zarr_path: Path, with_images: bool, max_episodes: int | No
     zarr_path = Path(zarr_path)
     if not zarr_path.exists():
         raise PushTConversionError(f"{zarr_path}: no such zarr store")
-    root = zarr.open_group(str(zarr_path), mode="r")
+    try:
+        root = zarr.open_group(str(zarr_path), mode="r")
+    except Exception as e:  # not a zarr group, or unreadable metadata
+        raise PushTConversionError(f"{zarr_path}: not a readable zarr group ({type(e).__name__}: {e})") from e
+    if max_episodes is not None and max_episodes < 1:
+        raise PushTConversionError(f"--max-episodes must be >= 1, got {max_episodes}")
     names = REQUIRED_ARRAYS + ((IMAGE_ARRAY,) if with_images else ())
     for name in names:
         try:
@@ -75,7 +82,7 @@ def load_and_validate(zarr_path: Path, with_images: bool, max_episodes: int | No
         except KeyError:
             raise PushTConversionError(f"{zarr_path}: missing array `{name}`") from None
 
-    ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+    ends = np.asarray(_read(root, "meta/episode_ends", slice(None)), dtype=np.int64)
     n_frames = root["data/state"].shape[0]
     if ends.ndim != 1 or len(ends) == 0:
         raise PushTConversionError(f"`meta/episode_ends` must be a non-empty 1-D array, got shape {ends.shape}")
@@ -96,7 +103,7 @@ def load_and_validate(zarr_path: Path, with_images: bool, max_episodes: int | No
     n_used = int(ends[-1])
     arrays = {"episode_ends": ends}
     for key, name in (("state", "data/state"), ("action", "data/action")):
-        values = np.asarray(root[name][:n_used], dtype=np.float64)
+        values = np.asarray(_read(root, name, slice(0, n_used)), dtype=np.float64)
         bad = np.argwhere(~np.isfinite(values))
         if len(bad):
             raise PushTConversionError(f"`{name}` has a non-finite value (NaN or inf) at index {tuple(int(v) for v in bad[0])}")
@@ -107,8 +114,15 @@ def load_and_validate(zarr_path: Path, with_images: bool, max_episodes: int | No
             f"and {root['data/action'].shape}"
         )
     if with_images:
-        arrays["img"] = root[IMAGE_ARRAY]  # read lazily, episode by episode
+        arrays["img"] = root  # images are read lazily, episode by episode
     return arrays
+
+
+def _read(root, name: str, rows: slice) -> np.ndarray:
+    try:
+        return root[name][rows]
+    except Exception as e:  # a corrupt or missing chunk: say which array
+        raise PushTConversionError(f"cannot read array `{name}` ({type(e).__name__}: {e})") from e
 
 
 def replay_recorded_state(pusht, state: np.ndarray) -> tuple[dict, float]:
@@ -153,6 +167,7 @@ def convert_pusht(
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
     env = gym.make("gym_pusht/PushT-v0", obs_type="environment_state_agent_pos")
     pusht = env.unwrapped
+    dataset = None
     try:
         dataset = LeRobotDataset.create(
             repo_id=repo_id,
@@ -167,15 +182,18 @@ def convert_pusht(
         t0, n_done = time.perf_counter(), 0
         bar = tqdm(total=len(ends), unit="episode", desc="Converting Push-T", disable=not progress)
         for start, end in zip(starts, ends, strict=True):
-            images = np.asarray(arrays["img"][start:end]) if with_images else None
+            images = np.asarray(_read(arrays["img"], IMAGE_ARRAY, slice(start, end))) if with_images else None
             for i in range(start, end):
-                obs, coverage = replay_recorded_state(pusht, arrays["state"][i])
+                obs, _ = replay_recorded_state(pusht, arrays["state"][i])
+                # next.* are what env.step(action) returns, as LeRobot's `next.` prefix and
+                # lerobot-eval mean: the reward after frame i's action, not at frame i's state
+                _, reward, _, _, info = pusht.step(arrays["action"][i])
                 frame = {
                     "observation.state": obs["agent_pos"].astype(np.float32),
                     "observation.environment_state": obs["environment_state"].astype(np.float32),
                     "action": arrays["action"][i].astype(np.float32),
-                    "next.reward": np.array([np.clip(coverage / pusht.success_threshold, 0.0, 1.0)], np.float32),
-                    "next.success": np.array([coverage > pusht.success_threshold]),
+                    "next.reward": np.array([reward], np.float32),
+                    "next.success": np.array([info["is_success"]]),
                     "next.done": np.array([i == end - 1]),
                     "task": PUSHT_TASK,
                 }
@@ -193,6 +211,11 @@ def convert_pusht(
         (staging / "dataset").rename(root)
     finally:
         env.close()
+        if dataset is not None:
+            # close the parquet writers first: left open, they write their files on garbage
+            # collection, after the staging folder is gone, and so recreate it
+            with contextlib.suppress(Exception):
+                dataset.finalize()
         shutil.rmtree(staging, ignore_errors=True)
     return LeRobotDataset(repo_id, root=root)
 

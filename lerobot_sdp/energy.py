@@ -3,9 +3,13 @@
 For every ``Conv1d``, ``ConvTranspose1d`` and ``Linear`` of the spiking U-Net, forward hooks
 record the dense multiply-accumulate count of one pass (MACs) and the input:
 
-* input is binary spikes (every conv after the encoding block): the layer does
-  accumulates only where a spike arrived, SOPs = T_S x psi x MACs (Eq. 14), with psi the
-  measured firing rate of that input (reported per SNN timestep too);
+* input is binary spikes (every conv after the encoding block): the layer does an
+  accumulate only where a spike meets a weight. SOPs are counted exactly, spike by spike:
+  each spike meets C_out / groups weights per kernel tap that lands inside the output.
+  Eq. 14's SOPs = T_S x psi x MACs, with psi the measured firing rate of that input
+  (reported per SNN timestep too), is the same count except at the borders, where it
+  charges zero padding at the rate psi; on Push-T's 16-step horizon, 4 steps deep in the
+  U-Net, that is up to 30% of a kernel-5 layer's taps;
 * input is float (the encoding conv, the diffusion-step MLP, the FiLM linears): MACs.
 
 Then (Eq. 12-13, extended with the float MACs the paper leaves out)
@@ -57,6 +61,23 @@ def dense_macs(module: nn.Module, inp: Tensor, out: Tensor) -> int:
     raise TypeError(f"not a counted layer: {type(module).__name__}")
 
 
+def spike_accumulates(module: nn.Module, spikes: Tensor) -> float:
+    """Accumulates a conv really does on binary input: per spike, C_out / groups weights for
+    every kernel tap that lands inside the output (zero padding carries no spike)."""
+    if not isinstance(module, (nn.Conv1d, nn.ConvTranspose1d)):
+        raise TypeError(f"spike accumulates are counted for Conv1d / ConvTranspose1d, not {type(module).__name__}")
+    g = module.groups
+    per_group = spikes.reshape(spikes.shape[0], g, -1, spikes.shape[-1]).sum(2)  # spikes per (group, position)
+    ones = torch.ones(g, 1, module.kernel_size[0], dtype=per_group.dtype, device=per_group.device)
+    if isinstance(module, nn.Conv1d):  # taps[o] = spikes in output o's receptive field
+        taps = nn.functional.conv1d(per_group, ones, None, module.stride, module.padding, module.dilation, g)
+    else:  # each input spike scatters to K outputs, minus those the padding crops
+        taps = nn.functional.conv_transpose1d(
+            per_group, ones, None, module.stride, module.padding, module.output_padding, g, module.dilation
+        )
+    return float(taps.sum()) * (module.out_channels // g)
+
+
 def is_spike_tensor(x: Tensor) -> bool:
     return bool(((x == 0) | (x == 1)).all())
 
@@ -68,7 +89,7 @@ class LayerCount:
     name: str
     kind: str  # "spike" or "float"
     macs: float  # dense MACs of one pass over one sample (one SNN timestep for spike layers)
-    sops: float = 0.0  # spike-driven accumulates (Eq. 14)
+    sops: float = 0.0  # spike-driven accumulates (Eq. 14, counted spike by spike)
     float_macs: float = 0.0  # MACs that stay multiply-accumulates
     firing_rate: float | None = None  # mean input firing rate psi
     firing_rate_per_timestep: list[float] | None = None
@@ -119,7 +140,7 @@ class OperationCounter:
                 t = self.snn_timesteps
                 rates = x.detach().reshape(t, -1).float().mean(dim=1)  # psi per SNN timestep
                 row.macs += macs_call / (t * self.batch_size)
-                row.sops += float(rates.mean()) * macs_call / self.batch_size
+                row.sops += spike_accumulates(layer, x.detach()) / self.batch_size
                 self._rate_sums[name] = self._rate_sums.get(name, 0) + rates
             else:
                 row.macs += macs_call / self.batch_size

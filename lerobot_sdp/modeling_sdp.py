@@ -8,17 +8,18 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
   per-layer spread of the LIF thresholds), which ``lerobot-train`` logs next to the loss;
 * ``get_optim_params`` puts the LCMT parameters in their own optimizer group
   (``threshold_lr``, no weight decay);
-* observations with NaN or inf, and non-finite generated actions, raise instead of
-  reaching a robot;
-* ``from_pretrained`` refuses checkpoints that are not ``"sdp"`` or whose weights do not
-  fit the configured architecture, naming the missing and unexpected keys (LeRobot's own
-  loader is ``strict=False`` and would run half-loaded).
+* observations that are missing, of the wrong shape or dtype, or hold NaN or inf, and
+  non-finite generated actions, raise naming the key instead of reaching a robot;
+* ``from_pretrained`` refuses checkpoints that are not ``"sdp"``, unreadable (truncated)
+  weight files, and weights that do not fit the configured architecture, naming the file
+  and the missing, unexpected or mis-shaped keys (LeRobot's own loader is ``strict=False``
+  and would run half-loaded).
 """
 
 import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-from lerobot.utils.constants import ACTION
 from lerobot.utils.device_utils import resolve_safetensors_device
+from safetensors import SafetensorError
 from safetensors.torch import load_model as load_model_as_safetensor
 from torch import Tensor
 
@@ -79,6 +80,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Training/validation loss, plus spiking diagnostics for ``lerobot-train``'s log."""
+        self._check_observation(batch, finite=False)
         loss, _ = super().forward(batch)
         return loss, self.spiking_diagnostics()
 
@@ -107,7 +109,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        _check_finite(batch, "observation")
+        self._check_observation(batch)
         actions = super().predict_action_chunk(batch, noise=noise)
         if not torch.isfinite(actions).all():
             raise FloatingPointError(
@@ -120,8 +122,31 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         # Checked on every call, not only when a new chunk is generated, so a bad sensor
         # reading fails at once instead of being queued for a later step.
-        _check_finite(batch, "observation")
+        self._check_observation(batch)
         return super().select_action(batch, noise=noise)
+
+    def _check_observation(self, batch: dict[str, Tensor], finite: bool = True) -> None:
+        """Every input feature present, with the configured trailing shape and the weights'
+        dtype, and (``finite``) no NaN or inf: a clear error naming the key, not a shape error
+        deep in the U-Net or a NaN action."""
+        dtype = self.diffusion.unet.decoder.conv.weight.dtype
+        for key, feature in self.config.input_features.items():
+            if key not in batch:
+                raise KeyError(f"observation `{key}` is missing; the policy's inputs are {sorted(self.config.input_features)}.")
+            value = batch[key]
+            n = len(feature.shape)
+            if tuple(value.shape[-n:]) != tuple(feature.shape) or value.ndim <= n:
+                raise ValueError(
+                    f"observation `{key}` has shape {tuple(value.shape)}; the policy expects (batch, [n_obs_steps,] "
+                    f"{', '.join(map(str, feature.shape))})."
+                )
+            if value.dtype != dtype:
+                raise TypeError(f"observation `{key}` has dtype {value.dtype}; the policy expects {dtype}.")
+            if finite and not torch.isfinite(value).all():
+                bad = (~torch.isfinite(value)).nonzero()[0].tolist()
+                raise ValueError(
+                    f"observation `{key}` contains NaN or inf (first at index {bad}); refusing to generate an action."
+                )
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
@@ -129,6 +154,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             missing, unexpected = load_model_as_safetensor(
                 model, model_file, strict=False, device=resolve_safetensors_device(map_location)
             )
+        except SafetensorError as e:  # truncated or not a safetensors file
+            raise ValueError(f"cannot read the weights file {model_file}: {e}") from e
         except RuntimeError as e:  # shape mismatches
             raise ValueError(f"weights in {model_file} do not fit the configured SDP architecture: {e}") from e
         if missing or unexpected:
@@ -139,13 +166,3 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             )
         return model
 
-
-def _check_finite(batch: dict[str, Tensor], what: str) -> None:
-    for key, value in batch.items():
-        if key == ACTION or not isinstance(value, Tensor) or not value.is_floating_point():
-            continue
-        if not torch.isfinite(value).all():
-            bad = (~torch.isfinite(value)).nonzero()[0].tolist()
-            raise ValueError(
-                f"{what} `{key}` contains NaN or inf (first at index {bad}); refusing to generate an action."
-            )

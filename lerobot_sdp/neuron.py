@@ -291,7 +291,13 @@ class LIFNode(nn.Module):
     def forward(self, x_seq: Tensor) -> Tensor:
         if x_seq.shape[2] != self.channels:
             raise ValueError(f"LIFNode expects {self.channels} channels on dim 2, got shape {tuple(x_seq.shape)}")
-        theta = self.threshold
+        # Membrane potential and threshold in fp32 whatever the input dtype (AMP gives bf16 or
+        # fp16 currents): bf16 has 8 significant bits, so a threshold of 0.499 would become
+        # 0.498 and tau * v would lose the charge it carries over. Spikes are exact in any
+        # dtype, so they go back out in the input's.
+        out_dtype = x_seq.dtype
+        x_seq = x_seq.float()
+        theta = self.threshold.float()
         if not self.fused:
             spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate)
         elif torch.is_grad_enabled() and (x_seq.requires_grad or theta.requires_grad):
@@ -300,7 +306,7 @@ class LIFNode(nn.Module):
             spikes = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], self.tau)
         if self.training:  # for the training log; inference skips the extra reduction
             self.firing_rate = spikes.detach().mean()
-        return spikes
+        return spikes.to(out_dtype)
 
     def extra_repr(self) -> str:
         return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, surrogate={self.surrogate}"

@@ -15,6 +15,7 @@ LIF node, never on two spike tensors (Fig. 3(b), which would give ternary values
 """
 
 import torch
+from torch.utils.checkpoint import checkpoint
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
 
@@ -206,17 +207,24 @@ class SpikingConditionalUnet1d(nn.Module):
         if global_cond is not None:
             cond = torch.cat([cond, global_cond], dim=-1)
 
+        # gradient_checkpointing, as LeRobot's U-Net: each residual block keeps only its input
+        # spikes and recomputes its currents, spikes and membrane potentials in backward.
+        use_gc = self.config.gradient_checkpointing and self.training and torch.is_grad_enabled()
+
+        def block(resnet, spikes):
+            return checkpoint(resnet, spikes, cond, use_reentrant=False) if use_gc else resnet(spikes, cond)
+
         spikes = self.encoder(x.transpose(1, 2))
         skips = []
         for resnet, resnet2, downsample in self.down_modules:
-            spikes = resnet2(resnet(spikes, cond), cond)
+            spikes = block(resnet2, block(resnet, spikes))
             skips.append(spikes)
             spikes = downsample(spikes)
         for resnet in self.mid_modules:
-            spikes = resnet(spikes, cond)
+            spikes = block(resnet, spikes)
         for resnet, resnet2, upsample in self.up_modules:
             spikes = torch.cat([spikes, skips.pop()], dim=2)
-            spikes = upsample(resnet2(resnet(spikes, cond), cond))
+            spikes = upsample(block(resnet2, block(resnet, spikes)))
         return self.decoder(self.final_conv(spikes)).transpose(1, 2)
 
     def lif_nodes(self) -> list[tuple[str, LIFNode]]:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import zarr
 
-from lerobot_sdp.convert_pusht import PushTConversionError, convert_pusht, main
+from lerobot_sdp.convert_pusht import PushTConversionError, convert_pusht, main, replay_recorded_state
 
 
 def _write_zarr(path, n_episodes=2, length=12, images=False, **overrides):
@@ -132,14 +132,20 @@ def test_real_pusht_episodes_match_gym_pusht_observations(tmp_path, require_shar
     assert ((0 <= reward) & (reward <= 1)).all()
     assert (success == (reward >= 1.0)).all()  # success is coverage > 0.95, i.e. reward clipped at 1
     assert reward[ends - 1].min() > 0.8  # the human demonstrations end with the T on the goal
+    # next.reward is the reward after the frame's action (LeRobot's `next.`, what lerobot-eval's
+    # env.step returns): where coverage changes between frames i and i+1, it is frame i+1's
+    last = set(ends - 1)
+    here = np.array([np.clip(replay_recorded_state(pusht, s)[1] / 0.95, 0, 1) for s in state])
+    changing = [i for i in range(len(state) - 1) if i not in last and abs(here[i + 1] - here[i]) > 0.01]
+    assert len(changing) > 30
+    closer_to_next = [abs(reward[i] - here[i + 1]) < abs(reward[i] - here[i]) for i in changing]
+    assert np.mean(closer_to_next) > 0.9
 
 
 def test_replayed_states_follow_the_recorded_physics(require_shared_data):
     """Replaying frame i exactly and stepping its action reaches frame i+1; legacy order does not."""
     import gymnasium as gym
     import gym_pusht  # noqa: F401
-
-    from lerobot_sdp.convert_pusht import replay_recorded_state
 
     source = zarr.open_group(require_shared_data, mode="r")
     state, action = source["data/state"][:2000], source["data/action"][:2000]
@@ -154,3 +160,58 @@ def test_replayed_states_follow_the_recorded_physics(require_shared_data):
         legacy.append(np.linalg.norm(pusht.step(action[i])[0][2:4] - state[i + 1, 2:4]))
     assert len(exact) == 150
     assert np.median(exact) < 3.0 < 10.0 < np.median(legacy)
+
+
+def test_not_a_zarr_is_refused(tmp_path):
+    src = tmp_path / "notes.zarr"
+    src.mkdir()
+    (src / "README").write_text("not a zarr store")
+    with pytest.raises(PushTConversionError, match="not a readable zarr group"):
+        convert_pusht(src, "local/bad", tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_corrupt_chunk_is_refused_naming_the_array(tmp_path):
+    src = _write_zarr(tmp_path / "corrupt.zarr")
+    chunks = [p for p in (src / "data" / "state").iterdir() if not p.name.startswith(".")]
+    assert chunks
+    for chunk in chunks:
+        chunk.write_bytes(b"\x00garbage" * 8)
+    with pytest.raises(PushTConversionError, match=r"cannot read array `data/state`"):
+        convert_pusht(src, "local/corrupt", tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "overrides, max_episodes, match",
+    [
+        ({"meta/episode_ends": np.array([], np.int64)}, None, "non-empty 1-D array"),
+        ({}, 0, r"--max-episodes must be >= 1, got 0"),
+    ],
+)
+def test_empty_dataset_is_refused(tmp_path, overrides, max_episodes, match):
+    src = _write_zarr(tmp_path / "empty.zarr", **overrides)
+    with pytest.raises(PushTConversionError, match=match):
+        convert_pusht(src, "local/empty", tmp_path / "out", max_episodes=max_episodes, progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_interrupted_conversion_leaves_nothing_behind(tmp_path, monkeypatch):
+    """Ctrl-C halfway (KeyboardInterrupt is not an Exception) still removes the staging folder."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    src = _write_zarr(tmp_path / "src.zarr")
+    calls = []
+    add_frame = LeRobotDataset.add_frame
+
+    def interrupted(self, frame):
+        calls.append(1)
+        if len(calls) == 15:  # in the second episode, after the first was saved
+            raise KeyboardInterrupt
+        return add_frame(self, frame)
+
+    monkeypatch.setattr(LeRobotDataset, "add_frame", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        convert_pusht(src, "local/int", tmp_path / "out", progress=False)
+    assert len(calls) == 15
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["src.zarr"]

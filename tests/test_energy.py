@@ -42,8 +42,11 @@ def test_toy_network_counts_match_hand_computation():
     assert rows["conv"].kind == "spike" and rows["conv"].macs == 72
     assert rows["conv"].firing_rate_per_timestep == [0.25, 0.5, 0.0, 1.0]
     assert rows["conv"].firing_rate == pytest.approx(0.4375)
-    # SOPs = sum_t psi_t * MACs = T_S * psi * MACs (Eq. 14) = 4 * 0.4375 * 72 = 126
-    assert rows["conv"].sops == pytest.approx(126.0) and rows["conv"].float_macs == 0
+    # SOPs, spike by spike: a spike at position 0 or 3 meets 2 of the 3 taps (the third is
+    # padding), at 1 or 2 all 3; each tap is C_out = 3 accumulates. t=0: ch0 at 0, 1 -> (2 + 3) * 3
+    # = 15; t=1: ch1 everywhere -> 10 * 3 = 30; t=2: 0; t=3: both channels -> 60. Total 105, where
+    # Eq. 14's T_S * psi * MACs = 4 * 0.4375 * 72 = 126 also charges the padding.
+    assert rows["conv"].sops == pytest.approx(105.0) and rows["conv"].float_macs == 0
     assert rows["fc"].kind == "float" and rows["fc"].float_macs == 20 and rows["fc"].sops == 0
 
 
@@ -54,8 +57,45 @@ def test_counts_are_per_sample():
     currents = torch.ones(4, 3, 2, 4)
     toy(currents, torch.randn(3, 4))
     rows = {r.name: r for r in counter.results()}
-    assert rows["conv"].macs == 72 and rows["conv"].sops == pytest.approx(4 * 72)
+    assert rows["conv"].macs == 72 and rows["conv"].sops == pytest.approx(4 * 60)
     assert rows["fc"].float_macs == 20
+
+
+def _brute_force_accumulates(layer, spikes):
+    """Loop over every spike and every weight it meets; count the ones that land in the output."""
+    (k,), (stride,), (pad,) = layer.kernel_size, layer.stride, layer.padding
+    n, _, length = spikes.shape
+    count = 0
+    for b, c, i in spikes.nonzero().tolist():
+        for tap in range(k):
+            if isinstance(layer, nn.Conv1d):  # output o reads input o * stride + tap - pad
+                o, rem = divmod(i - tap + pad, stride)
+                l_out = (length + 2 * pad - k) // stride + 1
+                lands = rem == 0 and 0 <= o < l_out
+            else:  # ConvTranspose1d: input i writes output i * stride + tap - pad
+                o = i * stride + tap - pad
+                lands = 0 <= o < (length - 1) * stride - 2 * pad + k
+            count += layer.out_channels * lands
+    return count
+
+
+@pytest.mark.parametrize(
+    "layer",
+    [nn.Conv1d(3, 4, 5, padding=2), nn.Conv1d(3, 4, 3, stride=2, padding=1), nn.ConvTranspose1d(3, 4, 4, 2, 1)],
+    ids=["conv_k5", "conv_stride2", "conv_transpose"],
+)
+def test_spike_accumulates_match_a_spike_by_spike_count(layer):
+    spikes = (torch.rand(2, 3, 7, generator=torch.Generator().manual_seed(0)) < 0.4).float()
+    counter = OperationCounter(layer, snn_timesteps=1)
+    out = layer(spikes)
+    row = counter.results()[0]
+    assert row.kind == "spike" and row.sops == _brute_force_accumulates(layer, spikes)
+    assert row.sops < row.firing_rate * row.macs  # Eq. 14's rate x MACs also charges the padding
+    # dense MACs: Conv1d computes C_in * K products per output, ConvTranspose1d C_out * K per input
+    if isinstance(layer, nn.Conv1d):
+        assert row.macs == out.numel() * 3 * layer.kernel_size[0]
+    else:
+        assert row.macs == spikes.numel() * 4 * 4
 
 
 def test_ann_twin_macs_are_counted_from_lerobot_unet():
@@ -94,14 +134,57 @@ def test_measured_firing_rates_lie_in_unit_interval_and_energy_follows_eq12_13()
     assert any(r.firing_rate > 0 for r in spike_rows)
     float_rows = {r.name for r in report.snn_layers if r.kind == "float"}
     assert "encoder.conv" in float_rows and any("cond_encoder" in n for n in float_rows)
-    e_ac, e_mac = ENERGY_PRESETS_PJ["fp32-45nm"]
-    step = report.totals()["per_denoising_step"]
-    assert step["energy_snn_uJ"] == pytest.approx((e_ac * report.sops + e_mac * report.snn_float_macs) * 1e-6)
-    assert step["energy_ann_uJ"] == pytest.approx(e_mac * report.ann_macs * 1e-6)
-    chunk = report.totals()["per_action_chunk"]
-    assert chunk["energy_snn_uJ"] == pytest.approx(3 * step["energy_snn_uJ"])  # num_inference_steps=3
     assert report.n_samples == 6
     assert set(report.thresholds) == {n for n, _ in policy.spiking_unet.lif_nodes()}
+
+
+def test_energy_matches_counts_made_another_way():
+    """Eq. 12-13 from counts the report does not make: accumulates as a conv of the spikes with
+    all-ones weights, float MACs and the ANN's MACs from PyTorch's FlopCounterMode (2 FLOPs per MAC)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    policy = _policy()
+    unet = policy.spiking_unet
+    sops, float_macs = [0.0], [0.0]
+
+    def spike_conv_hook(layer, args, out):
+        ones = torch.ones_like(layer.weight)
+        if isinstance(layer, nn.ConvTranspose1d):
+            sops[0] += nn.functional.conv_transpose1d(args[0], ones, None, layer.stride, layer.padding).sum().item()
+        else:
+            sops[0] += nn.functional.conv1d(args[0], ones, None, layer.stride, layer.padding).sum().item()
+
+    def float_hook(layer, args, out):
+        with FlopCounterMode(display=False) as flops:
+            layer.forward(args[0])  # forward, not __call__: no hooks, no recursion
+        float_macs[0] += flops.get_total_flops() / 2
+
+    handles = []
+    for name, m in unet.named_modules():
+        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and m is not unet.encoder.conv:
+            handles.append(m.register_forward_hook(spike_conv_hook))
+        elif isinstance(m, nn.Linear) or m is unet.encoder.conv:
+            handles.append(m.register_forward_hook(float_hook))
+    report = measure_energy(policy, _obs_batches(), progress=False)
+    for h in handles:
+        h.remove()
+    calls = report.n_samples * policy.config.num_inference_steps  # per sample, per denoising step
+    assert report.sops == pytest.approx(sops[0] / calls)
+    assert report.snn_float_macs == pytest.approx(float_macs[0] / calls)
+
+    ann = DiffusionConditionalUnet1d(policy.config, global_cond_dim=36)
+    with FlopCounterMode(display=False) as flops:
+        ann(torch.randn(1, 16, 2), torch.zeros(1, dtype=torch.long), torch.zeros(1, 36))
+    assert report.ann_macs == pytest.approx(flops.get_total_flops() / 2)
+
+    e_ac, e_mac = ENERGY_PRESETS_PJ["fp32-45nm"]
+    e_snn = (e_ac * sops[0] + e_mac * float_macs[0]) / calls * 1e-6
+    e_ann = e_mac * flops.get_total_flops() / 2 * 1e-6
+    step = report.totals()["per_denoising_step"]
+    assert step["energy_snn_uJ"] == pytest.approx(e_snn) and step["energy_ann_uJ"] == pytest.approx(e_ann)
+    assert step["reduction_pct"] == pytest.approx(100 * (1 - e_snn / e_ann))
+    chunk = report.totals()["per_action_chunk"]
+    assert chunk["energy_snn_uJ"] == pytest.approx(3 * e_snn)  # num_inference_steps = 3, no image encoder
 
 
 def test_silent_network_has_no_sops_downstream():
@@ -128,5 +211,31 @@ def test_figures_and_json(tmp_path):
     assert [p.name for p in paths] == ["firing_rates.png", "thresholds.png", "energy.png"]
     assert all(p.stat().st_size > 5000 for p in paths)
     data = json.loads(json.dumps(report.to_dict()))
-    assert data["totals"]["per_denoising_step"]["reduction_pct"] < 100
+    for part in ("per_denoising_step", "per_action_chunk"):
+        assert data["totals"][part] == pytest.approx(report.totals()[part])
     assert len(data["snn_layers"]) == len(report.snn_layers)
+
+
+def test_image_encoder_share_is_resnet18s_macs():
+    """An image policy's chunk adds one pass of LeRobot's ResNet-18 encoder per observation frame,
+    the same float ANN for SDP and its twin: ~1.81 GMACs at 224 x 224 (torchvision's figure)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    features = {
+        "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),
+    }
+    policy = _policy(input_features=features, crop_shape=None, num_inference_steps=2)
+    batch = {
+        "observation.state": torch.rand(1, 2, 2) * 2 - 1,
+        "observation.image": torch.rand(1, 2, 3, 224, 224),
+    }
+    report = measure_energy(policy, [batch], progress=False)
+    resnet18_without_fc = 1.814e9 - 512 * 1000
+    per_frame = report.encoder_macs_per_chunk / policy.config.n_obs_steps
+    assert per_frame == pytest.approx(resnet18_without_fc, rel=0.01)
+    chunk = report.totals()["per_action_chunk"]
+    e_enc = ENERGY_PRESETS_PJ["fp32-45nm"][1] * report.encoder_macs_per_chunk * 1e-6
+    assert chunk["observation_encoder_uJ"] == pytest.approx(e_enc)
+    assert chunk["energy_snn_uJ"] == pytest.approx(2 * report.totals()["per_denoising_step"]["energy_snn_uJ"] + e_enc)
+    assert chunk["reduction_pct"] < report.totals()["per_denoising_step"]["reduction_pct"]

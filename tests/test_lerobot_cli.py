@@ -32,27 +32,32 @@ def _run(tool, *args, env_extra=None, timeout=600):
     return proc.stdout + proc.stderr
 
 
-def make_tiny_pusht_dataset(root: Path, n_episodes: int = 2, length: int = 40):
+def make_tiny_pusht_dataset(root: Path, n_episodes: int = 2, length: int = 40, images: bool = False):
     """A Push-T-shaped LeRobotDataset (keypoints in pixels) written with LeRobotDataset.create."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_sdp.convert_pusht import PUSHT_TASK, pusht_features
 
     rng = np.random.default_rng(0)
-    dataset = LeRobotDataset.create("local/tiny_pusht", fps=10, features=pusht_features(False), root=root, use_videos=False)
+    features = pusht_features(images)
+    if images:  # what LeRobot's pixels_agent_pos env gives a policy: the image and the agent position
+        del features["observation.environment_state"]
+    dataset = LeRobotDataset.create(f"local/{root.name}", fps=10, features=features, root=root, use_videos=False)
     for _ in range(n_episodes):
         for i in range(length):
-            dataset.add_frame(
-                {
-                    "observation.state": rng.uniform(0, 512, 2).astype(np.float32),
-                    "observation.environment_state": rng.uniform(0, 512, 16).astype(np.float32),
-                    "action": rng.uniform(0, 512, 2).astype(np.float32),
-                    "next.reward": np.array([rng.uniform()], np.float32),
-                    "next.success": np.array([False]),
-                    "next.done": np.array([i == length - 1]),
-                    "task": PUSHT_TASK,
-                }
-            )
+            frame = {
+                "observation.state": rng.uniform(0, 512, 2).astype(np.float32),
+                "observation.environment_state": rng.uniform(0, 512, 16).astype(np.float32),
+                "action": rng.uniform(0, 512, 2).astype(np.float32),
+                "next.reward": np.array([rng.uniform()], np.float32),
+                "next.success": np.array([False]),
+                "next.done": np.array([i == length - 1]),
+                "task": PUSHT_TASK,
+            }
+            if images:
+                frame["observation.image"] = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
+                del frame["observation.environment_state"]
+            dataset.add_frame(frame)
         dataset.save_episode()
     dataset.finalize()
     return root
@@ -62,6 +67,11 @@ def _thresholds(model_file: Path) -> torch.Tensor:
     weights = load_file(model_file)
     m = torch.cat([v for k, v in sorted(weights.items()) if k.endswith(".m")])
     return m / torch.sqrt(1 + m**2)
+
+
+def _flat_weights(model_file: Path) -> torch.Tensor:
+    weights = load_file(model_file)
+    return torch.cat([weights[k].flatten().float() for k in sorted(weights)])
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +92,7 @@ def trained(tmp_path_factory):
         "--policy.optimizer_lr=0.01",
         "--policy.scheduler_warmup_steps=0",
         "--steps=4",
-        "--save_freq=4",
+        "--save_freq=2",
         "--log_freq=2",
         "--batch_size=4",
         "--num_workers=0",
@@ -120,11 +130,17 @@ def test_resume_keeps_optimizer_state_and_thresholds(trained):
     assert json.loads((step6 / "training_state" / "training_step.json").read_text())["step"] == 6
     adam = load_file(step6 / "training_state" / "optimizer_state.safetensors")
     assert {float(v) for k, v in adam.items() if k.endswith("/step")} == {6.0}  # 4 restored + 2 new
-    before = _thresholds(out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors")
-    after = _thresholds(step6 / "pretrained_model" / "model.safetensors")
-    moved_in_training = (before - 0.5).abs().mean()
-    # two more steps move thresholds far less than a restart from theta = 0.5 would undo
-    assert (after - before).abs().mean() < moved_in_training
+    # The weights go on from step 4 along the same path: steps 5-6 point the way steps 3-4 did
+    # (Adam's restored momentum; measured cosine 0.96, as for an uninterrupted run). Re-initialised
+    # weights with the same seed would retrace steps 1-2 from the start (cosine -1 to steps 3-4);
+    # with another init they would land far away (a norm far above two steps').
+    w2, w4, w6 = (
+        _flat_weights(out / "checkpoints" / step / "pretrained_model" / "model.safetensors")
+        for step in ("000002", "000004", "000006")
+    )
+    assert torch.nn.functional.cosine_similarity(w6 - w4, w4 - w2, dim=0) > 0.5
+    assert (w6 - w4).norm() < (w4 - w2).norm()
+    assert not torch.allclose(_thresholds(step6 / "pretrained_model" / "model.safetensors"), torch.tensor(0.5))
 
 
 def test_finetune_from_sdp_checkpoint(trained):
@@ -149,12 +165,12 @@ def test_finetune_from_sdp_checkpoint(trained):
     assert json.loads((ft / "checkpoints" / "000002" / "pretrained_model" / "config.json").read_text())["type"] == "sdp"
 
 
-def _eval(policy_path, out_dir, env_extra=None):
+def _eval(policy_path, out_dir, env_extra=None, obs_type="environment_state_agent_pos"):
     _run(
         "lerobot-eval",
         f"--policy.path={policy_path}",
         "--env.type=pusht",
-        "--env.obs_type=environment_state_agent_pos",
+        f"--env.obs_type={obs_type}",
         "--eval.n_episodes=2",
         "--eval.batch_size=2",
         "--eval.use_async_envs=false",
@@ -170,8 +186,21 @@ def _eval(policy_path, out_dir, env_extra=None):
 
 
 def test_lerobot_eval_rolls_out_in_gym_pusht(trained):
+    """The policy's actions drive the env: two checkpoints give other agent paths (the rendered
+    episode videos differ) under the same env seeds; a rollout that ignored them would not."""
+    import hashlib
+
     tmp, _, out, _ = trained
-    _eval(out / "checkpoints" / "000004" / "pretrained_model", tmp / "eval_local")
+    videos = {}
+    for step in ("000002", "000004"):
+        info = _eval(out / "checkpoints" / step / "pretrained_model", tmp / f"eval_local_{step}")
+        metrics = info["per_task"][0]["metrics"]
+        assert info["overall"]["avg_max_reward"] == pytest.approx(np.mean(metrics["max_rewards"]))
+        assert all(s >= m for s, m in zip(metrics["sum_rewards"], metrics["max_rewards"], strict=True))
+        paths = info["overall"]["video_paths"]
+        assert len(paths) == 2
+        videos[step] = [hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths]
+    assert all(a != b for a, b in zip(videos["000002"], videos["000004"], strict=True))
 
 
 def test_lerobot_eval_from_hub_repo_id_offline(trained):
@@ -199,3 +228,71 @@ def test_energy_command_on_a_trained_checkpoint(trained):
     assert all(0 <= r["firing_rate"] <= 1 for r in result["snn_layers"] if r["kind"] == "spike")
     for name in ("firing_rates.png", "thresholds.png", "energy.png"):
         assert (report_dir / name).stat().st_size > 5000
+
+
+def test_lerobot_train_with_amp_on_cpu(trained):
+    """--policy.use_amp=true trains in bf16 autocast on CPU; the thresholds are saved in fp32."""
+    tmp, data, _, _ = trained
+    out = tmp / "train_amp"
+    log = _run(
+        "lerobot-train",
+        "--policy.type=sdp",
+        "--dataset.repo_id=local/tiny_pusht",
+        f"--dataset.root={data}",
+        *TINY_POLICY,
+        "--policy.use_amp=true",
+        "--policy.gradient_checkpointing=true",
+        "--steps=2",
+        "--save_freq=2",
+        "--log_freq=1",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--env_eval_freq=0",
+        f"--output_dir={out}",
+    )
+    model_dir = out / "checkpoints" / "000002" / "pretrained_model"
+    config = json.loads((model_dir / "config.json").read_text())
+    assert config["use_amp"] is True and config["gradient_checkpointing"] is True
+    weights = load_file(model_dir / "model.safetensors")
+    thresholds = [v for k, v in weights.items() if k.endswith(".m")]
+    assert thresholds and all(v.dtype == torch.float32 for v in thresholds)
+    losses = [float(part.split(":")[1]) for part in log.split() if part.startswith("loss:")]
+    assert losses and all(np.isfinite(losses))
+
+
+def test_resume_from_a_missing_checkpoint_is_refused(tmp_path):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    missing = tmp_path / "nowhere" / "train_config.json"
+    proc = subprocess.run(
+        [str(BIN / "lerobot-train"), f"--config_path={missing}", "--resume=true"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert proc.returncode != 0
+    assert str(missing) in proc.stdout + proc.stderr
+    assert not (tmp_path / "nowhere").exists()  # nothing created in its place
+
+
+def test_image_sdp_trains_and_evaluates_on_pixels(tmp_path):
+    """observation.image through LeRobot's ResNet-18 encoder (random init, no download), then
+    lerobot-eval on gym-pusht's rendered pixels."""
+    data = make_tiny_pusht_dataset(tmp_path / "tiny_pusht_images", length=30, images=True)
+    out = tmp_path / "train_images"
+    _run(
+        "lerobot-train",
+        "--policy.type=sdp",
+        "--dataset.repo_id=local/tiny_pusht_images",
+        f"--dataset.root={data}",
+        *TINY_POLICY,
+        "--steps=2",
+        "--save_freq=2",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--env_eval_freq=0",
+        f"--output_dir={out}",
+    )
+    model_dir = out / "checkpoints" / "000002" / "pretrained_model"
+    config = json.loads((model_dir / "config.json").read_text())
+    assert config["input_features"]["observation.image"]["shape"] == [3, 96, 96]
+    assert config["pretrained_backbone_weights"] is None
+    assert any(k.startswith("diffusion.rgb_encoder.0.backbone.") for k in load_file(model_dir / "model.safetensors"))
+    _eval(model_dir, tmp_path / "eval_pixels", obs_type="pixels_agent_pos")

@@ -222,3 +222,34 @@ def test_inference_path_gives_the_same_spikes_as_training_paths():
     assert training.requires_grad and not inference.requires_grad
     assert torch.equal(inference, training) and torch.equal(inference, reference)
     assert 0 < inference.mean() < 1
+
+
+def test_threshold_and_membrane_stay_fp32_for_bf16_input():
+    """AMP on CPU hands the LIF bf16 currents; a threshold of 0.499 must not round to bf16's 0.498."""
+    dtype = torch.bfloat16
+    lif = LIFNode(1, threshold_mode="fixed", threshold_init=0.5, threshold_offset=-0.001)
+    below = torch.tensor(0.498046875, dtype=dtype)  # exact in bf16, and < 0.499
+    assert below.float().item() == 0.498046875 and torch.tensor(0.499, dtype=dtype).item() == below.item()
+    spikes = lif(below.view(1, 1, 1, 1))
+    assert spikes.dtype == dtype and spikes.item() == 0
+    assert lif(torch.tensor(0.5, dtype=dtype).view(1, 1, 1, 1)).item() == 1
+    # the charge carried over is fp32 too: a bf16 membrane (u rounded to 8 bits at every
+    # timestep) flips 579 of these 800k spikes
+    lif = LIFNode(1, threshold_mode="fixed", threshold_init=0.5)
+    x = (torch.randn(4, 1, 1, 200_000, generator=torch.Generator().manual_seed(0)) * 0.3 + 0.25).to(dtype)
+    assert torch.equal(lif(x).float(), lif(x.float()))
+
+
+def test_lcmt_under_cpu_autocast_trains_fp32_thresholds():
+    torch.manual_seed(0)
+    lif = LIFNode(3)
+    conv = torch.nn.Conv1d(3, 3, 1)
+    x = torch.randn(4, 2, 3, 5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        current = conv(x.flatten(0, 1)).view(4, 2, 3, 5)
+        assert current.dtype == torch.bfloat16
+        spikes = lif(current)
+    assert spikes.dtype == torch.bfloat16
+    (spikes.float() * torch.arange(5.0)).sum().backward()
+    assert lif.m.dtype == lif.m.grad.dtype == torch.float32 and lif.m.grad.abs().min() > 0
+    assert conv.weight.grad is not None and conv.weight.grad.abs().sum() > 0

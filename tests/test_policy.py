@@ -315,3 +315,110 @@ def test_checkpoints_load_across_compile_settings(tmp_path):
         assert torch.equal(plain.state_dict()[key], value), key
     _policy().save_pretrained(tmp_path / "plain")
     SpikingDiffusionPolicy.from_pretrained(tmp_path / "plain", config=small_config(compile_model=True))
+
+
+def test_ddim_sampling_is_deterministic_given_the_initial_noise():
+    """DDIM (eta = 0) runs num_inference_steps U-Net calls and draws no fresh noise, unlike DDPM."""
+    policy = _policy(noise_scheduler_type="DDIM", num_inference_steps=4)
+    assert type(policy.diffusion.noise_scheduler).__name__ == "DDIMScheduler"
+    calls = []
+    policy.spiking_unet.register_forward_hook(lambda *_: calls.append(1))
+    batch = {k: v.unsqueeze(1).expand(-1, 2, -1) for k, v in _obs().items()}
+    noise = torch.randn(1, 16, 2, generator=torch.Generator().manual_seed(1))
+    torch.manual_seed(0)
+    first = policy.predict_action_chunk(batch, noise=noise)
+    torch.manual_seed(123)  # another global RNG state: DDPM would give other actions
+    second = policy.predict_action_chunk(batch, noise=noise)
+    assert len(calls) == 8 and torch.equal(first, second)
+    assert first.shape == (1, 8, 2) and first.abs().max() <= 1.0  # clip_sample keeps [-1, 1]
+    other = policy.predict_action_chunk(batch, noise=torch.randn(1, 16, 2))
+    assert not torch.equal(first, other)
+
+
+def test_training_and_inference_under_cpu_autocast():
+    """--policy.use_amp on CPU is bf16 autocast: loss and actions stay finite, LCMT stays fp32."""
+    policy = _policy()
+    policy.train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, diagnostics = policy.forward(pusht_batch())
+    assert torch.isfinite(loss) and 0 < diagnostics["firing_rate"] < 1
+    loss.backward()
+    for _, lif in policy.spiking_unet.lif_nodes():
+        assert lif.m.dtype == torch.float32 and lif.m.grad is not None and lif.m.grad.any()
+    policy.eval()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        chunk = _chunk(policy)
+    assert torch.isfinite(chunk).all() and chunk.abs().max() <= 1.0
+
+
+def test_compiled_unet_matches_eager_on_cpu():
+    """The fused LIF (a custom autograd.Function) and the firing-rate side effect under
+    torch.compile: dynamo and AOTAutograd trace forward and backward. The "aot_eager" backend
+    skips inductor's C++ code generation, which takes over ten minutes on 2 CPU cores."""
+    from torch._dynamo.utils import counters
+
+    eager = _policy()
+    compiled = _policy()
+    compiled.load_state_dict(eager.state_dict())
+    compiled.spiking_unet.compile(backend="aot_eager")
+    counters.clear()
+    batch = pusht_batch()
+    results = []
+    for policy in (eager, compiled):
+        policy.train()
+        torch.manual_seed(0)  # same noise and timesteps in compute_loss
+        loss, diagnostics = policy.forward(batch)
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in policy.spiking_unet.named_parameters()}
+        policy.eval()
+        results.append((loss.detach(), diagnostics["firing_rate"], grads, _chunk(policy)))
+    (loss_e, rate_e, grads_e, chunk_e), (loss_c, rate_c, grads_c, chunk_c) = results
+    torch.testing.assert_close(loss_c, loss_e)
+    assert rate_c == pytest.approx(rate_e) and 0 < rate_e < 1
+    for name, grad in grads_e.items():
+        torch.testing.assert_close(grads_c[name], grad, msg=name)
+    torch.testing.assert_close(chunk_c, chunk_e)
+    assert counters["stats"]["unique_graphs"] >= 2  # training and inference graphs were compiled
+
+
+
+@pytest.mark.parametrize(
+    "key, value, error, match",
+    [
+        ("observation.state", torch.rand(1, 3), ValueError, r"`observation.state` has shape \(1, 3\).*\(batch, \[n_obs_steps,\] 2\)"),
+        ("observation.environment_state", torch.rand(16), ValueError, r"`observation.environment_state` has shape \(16,\)"),
+        ("observation.state", torch.rand(1, 2, dtype=torch.float64), TypeError, r"`observation.state` has dtype torch.float64.*float32"),
+        ("observation.state", torch.randint(0, 512, (1, 2)), TypeError, r"`observation.state` has dtype torch.int64"),
+        ("observation.environment_state", None, KeyError, r"`observation.environment_state` is missing"),
+    ],
+)
+def test_observation_of_wrong_shape_dtype_or_missing_is_named(key, value, error, match):
+    policy = _policy()
+    policy.eval()
+    obs = _obs()
+    if value is None:
+        obs.pop(key)
+    else:
+        obs[key] = value
+    with pytest.raises(error, match=match):
+        policy.select_action(obs)
+    assert len(policy._queues["action"]) == 0  # nothing was queued
+
+
+def test_truncated_weights_file_is_refused_naming_it(tmp_path):
+    _policy().save_pretrained(tmp_path)
+    weights = tmp_path / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    with pytest.raises(ValueError, match=r"cannot read the weights file .*model.safetensors"):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path)
+
+
+def test_dataset_with_another_action_dimension_is_refused(tmp_path):
+    """Fine-tuning a 2-D Push-T checkpoint on a 3-D action dataset: LeRobot passes the dataset's features."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    _policy().save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (3,))}
+    with pytest.raises(ValueError, match=r"do not fit(.|\n)*decoder\.conv\.weight"):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path, config=config)

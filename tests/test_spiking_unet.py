@@ -165,3 +165,38 @@ def test_gradients_reach_every_parameter_including_thresholds():
     dead = [n for n, p in unet.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or not p.grad.any()]
     assert dead == []
     assert all(lif.m.grad.abs().min() > 0 for _, lif in unet.lif_nodes())  # every channel's threshold
+
+
+def _saved_bytes(fn):
+    """Run fn(); return its result and the bytes autograd saved for backward meanwhile."""
+    total = 0
+
+    def pack(t):
+        nonlocal total
+        total += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        out = fn()
+    return out, total
+
+
+def test_gradient_checkpointing_gives_the_same_gradients_with_less_saved():
+    x, t, cond = _inputs()
+    grads, saved = {}, {}
+    for gc in (False, True):
+        unet, _ = _unet(gradient_checkpointing=gc)
+        unet.train()
+        out, saved[gc] = _saved_bytes(lambda: unet(x, t, cond))
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        grads[gc] = {n: p.grad.clone() for n, p in unet.named_parameters()}
+        firing = [lif.firing_rate for _, lif in unet.lif_nodes()]
+        assert all(r is not None for r in firing)
+    assert grads[True].keys() == grads[False].keys()
+    for name, g in grads[False].items():
+        torch.testing.assert_close(grads[True][name], g, rtol=1e-5, atol=1e-6, msg=name)
+    assert saved[True] < 0.5 * saved[False], (saved[True], saved[False])
+    # only in training: eval and no-grad calls never checkpoint
+    unet.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(unet(x, t, cond), out.detach())
