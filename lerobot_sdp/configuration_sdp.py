@@ -43,7 +43,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
         snn_timesteps: T_S, SNN timesteps per denoiser call (paper: 4; Table III ablates 1-8).
         lif_tau: membrane decay factor tau of Eq. 4, in [0, 1].
         threshold_mode: ``"lcmt"`` (learnable channel-wise thresholds, Eq. 9-11) or
-            ``"fixed"`` (one constant threshold, the SDDPM-style baseline of Table II).
+            ``"fixed"`` (one constant threshold for every channel; the rest of SDP unchanged, so
+            not the SDDPM network of Table II).
         threshold_init: initial LCMT threshold theta_c, in (-1, 1) since theta = m / sqrt(1 + m^2);
             for ``"fixed"`` the constant threshold (> 0).
         threshold_offset: added to the fixed threshold (Table II sweeps -0.003 ... +0.003);

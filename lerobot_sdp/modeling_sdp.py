@@ -132,7 +132,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         dtype = self.diffusion.unet.decoder.conv.weight.dtype
         for key, feature in self.config.input_features.items():
             if key not in batch:
-                raise KeyError(f"observation `{key}` is missing; the policy's inputs are {sorted(self.config.input_features)}.")
+                inputs = sorted(self.config.input_features)
+                raise KeyError(f"observation `{key}` is missing; the policy's inputs are {inputs}.")
             value = batch[key]
             n = len(feature.shape)
             if tuple(value.shape[-n:]) != tuple(feature.shape) or value.ndim <= n:

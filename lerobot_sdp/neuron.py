@@ -247,7 +247,7 @@ class LIFNode(nn.Module):
         tau: membrane decay factor of Eq. 4 (the paper's tau; 0.25 by default).
         threshold_mode: ``"lcmt"`` learns theta_c = m_c / sqrt(1 + m_c^2) per channel
             (Eq. 9-11); ``"fixed"`` uses the constant ``threshold_init + threshold_offset``
-            for every channel, the SDDPM-style baseline of the paper's Table II.
+            for every channel (the threshold ablation of Table II, inside SDP; not the SDDPM network).
         threshold_init: initial (lcmt) or constant (fixed) threshold.
         threshold_offset: added to the fixed threshold (Table II's +/-0.001 ... 0.003).
         surrogate: the surrogate derivative of H (a :class:`Surrogate`, or a name in

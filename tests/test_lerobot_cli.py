@@ -230,26 +230,29 @@ def test_energy_command_on_a_trained_checkpoint(trained):
         assert (report_dir / name).stat().st_size > 5000
 
 
-def test_lerobot_train_with_amp_on_cpu(trained):
-    """--policy.use_amp=true trains in bf16 autocast on CPU; the thresholds are saved in fp32."""
-    tmp, data, _, _ = trained
-    out = tmp / "train_amp"
-    log = _run(
+def _train_two_steps(data: Path, out: Path, *extra: str) -> str:
+    """lerobot-train --policy.type=sdp for 2 steps on a dataset made by make_tiny_pusht_dataset."""
+    return _run(
         "lerobot-train",
         "--policy.type=sdp",
-        "--dataset.repo_id=local/tiny_pusht",
+        f"--dataset.repo_id=local/{data.name}",
         f"--dataset.root={data}",
         *TINY_POLICY,
-        "--policy.use_amp=true",
-        "--policy.gradient_checkpointing=true",
+        *extra,
         "--steps=2",
         "--save_freq=2",
-        "--log_freq=1",
         "--batch_size=4",
         "--num_workers=0",
         "--env_eval_freq=0",
         f"--output_dir={out}",
     )
+
+
+def test_lerobot_train_with_amp_on_cpu(trained):
+    """--policy.use_amp=true trains in bf16 autocast on CPU; the thresholds are saved in fp32."""
+    tmp, data, _, _ = trained
+    out = tmp / "train_amp"
+    log = _train_two_steps(data, out, "--policy.use_amp=true", "--policy.gradient_checkpointing=true", "--log_freq=1")
     model_dir = out / "checkpoints" / "000002" / "pretrained_model"
     config = json.loads((model_dir / "config.json").read_text())
     assert config["use_amp"] is True and config["gradient_checkpointing"] is True
@@ -277,19 +280,7 @@ def test_image_sdp_trains_and_evaluates_on_pixels(tmp_path):
     lerobot-eval on gym-pusht's rendered pixels."""
     data = make_tiny_pusht_dataset(tmp_path / "tiny_pusht_images", length=30, images=True)
     out = tmp_path / "train_images"
-    _run(
-        "lerobot-train",
-        "--policy.type=sdp",
-        "--dataset.repo_id=local/tiny_pusht_images",
-        f"--dataset.root={data}",
-        *TINY_POLICY,
-        "--steps=2",
-        "--save_freq=2",
-        "--batch_size=4",
-        "--num_workers=0",
-        "--env_eval_freq=0",
-        f"--output_dir={out}",
-    )
+    _train_two_steps(data, out)
     model_dir = out / "checkpoints" / "000002" / "pretrained_model"
     config = json.loads((model_dir / "config.json").read_text())
     assert config["input_features"]["observation.image"]["shape"] == [3, 96, 96]
