@@ -64,9 +64,16 @@ def main():
     parser.add_argument("--samples", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("outputs/validation_mse"))
+    parser.add_argument("--keep", nargs="*", default=[],
+                        help="run names whose curves to keep from --output's validation_mse.json instead of recomputing")
     args = parser.parse_args()
     episodes = parse_episodes(args.episodes)
     results = {}
+    if args.keep:
+        previous = json.loads((args.output / "validation_mse.json").read_text())
+        if (previous["episodes"], previous["samples"]) != (args.episodes, args.samples):
+            raise SystemExit(f"--keep: {args.output / 'validation_mse.json'} used other episodes or samples")
+        results = {name: previous["curves"][name] for name in args.keep}
     for run in args.runs:
         curve = []
         for ckpt in sorted((run / "checkpoints").iterdir()):

@@ -79,7 +79,15 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         return groups
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        """Training/validation loss, plus spiking diagnostics for ``lerobot-train``'s log."""
+        """Training/validation loss, plus spiking diagnostics for ``lerobot-train``'s log.
+
+        On CPU this turns on flush-to-zero for denormal floats (``torch.set_flush_denormal``,
+        process-wide): backpropagation through the deep spiking layers of a trained SDP makes
+        gradients below 1.2e-38, and x86 arithmetic on denormals is slow enough to make a
+        training step several times slower (README "Results"). Flushed values are < 1.2e-38.
+        """
+        if self.diffusion.unet.decoder.conv.weight.device.type == "cpu":
+            torch.set_flush_denormal(True)
         self._check_observation(batch, finite=False)
         loss, _ = super().forward(batch)
         return loss, self.spiking_diagnostics()

@@ -422,3 +422,17 @@ def test_dataset_with_another_action_dimension_is_refused(tmp_path):
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (3,))}
     with pytest.raises(ValueError, match=r"do not fit(.|\n)*decoder\.conv\.weight"):
         SpikingDiffusionPolicy.from_pretrained(tmp_path, config=config)
+
+
+def test_training_on_cpu_flushes_denormals():
+    """Denormal gradients made a trained SDP's CPU training step several times slower."""
+    denormal = torch.tensor([1e-39])
+    torch.set_flush_denormal(False)
+    try:
+        assert (denormal * 1.0).item() != 0.0
+        policy = _policy()
+        policy.train()
+        policy.forward(pusht_batch())
+        assert (denormal * 1.0).item() == 0.0
+    finally:
+        torch.set_flush_denormal(False)
