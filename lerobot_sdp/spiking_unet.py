@@ -158,7 +158,8 @@ class SpikingConditionalUnet1d(nn.Module):
     Args:
         config: a :class:`~lerobot_sdp.configuration_sdp.SpikingDiffusionConfig` (uses
             ``down_dims``, ``kernel_size``, ``n_groups``, ``diffusion_step_embed_dim``,
-            ``use_film_scale_modulation``, ``snn_timesteps`` and the LIF fields).
+            ``use_film_scale_modulation``, ``snn_timesteps``, ``gradient_checkpointing`` and the
+            LIF fields).
         global_cond_dim: size of the flattened observation feature.
     """
 

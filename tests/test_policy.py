@@ -426,8 +426,8 @@ def test_dataset_with_another_action_dimension_is_refused(tmp_path):
 
 def test_training_on_cpu_flushes_denormals():
     """Denormal gradients made a trained SDP's CPU training step several times slower."""
-    denormal = torch.tensor([1e-39])
-    torch.set_flush_denormal(False)
+    torch.set_flush_denormal(False)  # other tests' training forwards turned it on
+    denormal = torch.tensor([1e-39])  # made after: with flushing on it would already be 0
     try:
         assert (denormal * 1.0).item() != 0.0
         policy = _policy()
