@@ -95,10 +95,6 @@ VARIANTS = dict(
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=1),
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=2),
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=8),
-        # what the decoder reads, and how the U-Net's output becomes the clean action
-        variant("atan", 1e-3, prediction_type="sample", readout="current"),
-        variant("atan", 1e-3, prediction_type="sample", parametrization="v"),
-        variant("atan", 1e-3, prediction_type="sample", readout="current", parametrization="v"),
     ]
 )
 
