@@ -22,13 +22,12 @@ complete, so an error never leaves a half-written dataset.
 """
 
 import argparse
-import contextlib
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from lerobot_sdp.dataset_staging import staged_dataset
 
 PUSHT_FPS = 10
 PUSHT_TASK = "Push the T-shaped block onto the T-shaped target."
@@ -163,60 +162,42 @@ def convert_pusht(
         raise FileExistsError(f"{root} already exists; pass --overwrite to replace it")
     arrays = load_and_validate(Path(zarr_path), with_images, max_episodes)
 
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
     env = gym.make("gym_pusht/PushT-v0", obs_type="environment_state_agent_pos")
     pusht = env.unwrapped
-    dataset = None
     try:
-        dataset = LeRobotDataset.create(
-            repo_id=repo_id,
-            fps=PUSHT_FPS,
-            features=pusht_features(with_images),
-            root=staging / "dataset",
-            robot_type="2d pointer",
-            use_videos=False,
-        )
-        ends = arrays["episode_ends"]
-        starts = np.concatenate([[0], ends[:-1]])
-        t0, n_done = time.perf_counter(), 0
-        bar = tqdm(total=len(ends), unit="episode", desc="Converting Push-T", disable=not progress)
-        for start, end in zip(starts, ends, strict=True):
-            images = np.asarray(_read(arrays["img"], IMAGE_ARRAY, slice(start, end))) if with_images else None
-            for i in range(start, end):
-                obs, _ = replay_recorded_state(pusht, arrays["state"][i])
-                # next.* are what env.step(action) returns, as LeRobot's `next.` prefix and
-                # lerobot-eval mean: the reward after frame i's action, not at frame i's state
-                _, reward, _, _, info = pusht.step(arrays["action"][i])
-                frame = {
-                    "observation.state": obs["agent_pos"].astype(np.float32),
-                    "observation.environment_state": obs["environment_state"].astype(np.float32),
-                    "action": arrays["action"][i].astype(np.float32),
-                    "next.reward": np.array([reward], np.float32),
-                    "next.success": np.array([info["is_success"]]),
-                    "next.done": np.array([i == end - 1]),
-                    "task": PUSHT_TASK,
-                }
-                if with_images:
-                    frame["observation.image"] = np.clip(images[i - start], 0, 255).astype(np.uint8)
-                dataset.add_frame(frame)
-            dataset.save_episode()
-            n_done += end - start
-            bar.update(1)
-            bar.set_postfix(frames=n_done, fps=f"{n_done / (time.perf_counter() - t0):.0f}")
-        bar.close()
-        dataset.finalize()
-        if root.exists():
-            shutil.rmtree(root)
-        (staging / "dataset").rename(root)
+        with staged_dataset(
+            root, overwrite, repo_id=repo_id, fps=PUSHT_FPS, features=pusht_features(with_images), robot_type="2d pointer"
+        ) as dataset:
+            ends = arrays["episode_ends"]
+            starts = np.concatenate([[0], ends[:-1]])
+            t0, n_done = time.perf_counter(), 0
+            bar = tqdm(total=len(ends), unit="episode", desc="Converting Push-T", disable=not progress)
+            for start, end in zip(starts, ends, strict=True):
+                images = np.asarray(_read(arrays["img"], IMAGE_ARRAY, slice(start, end))) if with_images else None
+                for i in range(start, end):
+                    obs, _ = replay_recorded_state(pusht, arrays["state"][i])
+                    # next.* are what env.step(action) returns, as LeRobot's `next.` prefix and
+                    # lerobot-eval mean: the reward after frame i's action, not at frame i's state
+                    _, reward, _, _, info = pusht.step(arrays["action"][i])
+                    frame = {
+                        "observation.state": obs["agent_pos"].astype(np.float32),
+                        "observation.environment_state": obs["environment_state"].astype(np.float32),
+                        "action": arrays["action"][i].astype(np.float32),
+                        "next.reward": np.array([reward], np.float32),
+                        "next.success": np.array([info["is_success"]]),
+                        "next.done": np.array([i == end - 1]),
+                        "task": PUSHT_TASK,
+                    }
+                    if with_images:
+                        frame["observation.image"] = np.clip(images[i - start], 0, 255).astype(np.uint8)
+                    dataset.add_frame(frame)
+                dataset.save_episode()
+                n_done += end - start
+                bar.update(1)
+                bar.set_postfix(frames=n_done, fps=f"{n_done / (time.perf_counter() - t0):.0f}")
+            bar.close()
     finally:
         env.close()
-        if dataset is not None:
-            # close the parquet writers first: left open, they write their files on garbage
-            # collection, after the staging folder is gone, and so recreate it
-            with contextlib.suppress(Exception):
-                dataset.finalize()
-        shutil.rmtree(staging, ignore_errors=True)
     return LeRobotDataset(repo_id, root=root)
 
 
