@@ -49,3 +49,4 @@ for name in ${RUNS:-sdp ann}; do
   run "$name" "${CONFIG[$name]}" &
 done
 wait
+python "$here/benchmarks/robosuite_summary.py" "$OUT" --output "$OUT/summary.json"

@@ -67,7 +67,7 @@ def import_robosuite():
     return robosuite
 
 
-def make_robosuite(task: str, offscreen: bool, seed: int | None = None):
+def make_robosuite(task: str, offscreen: bool):
     """A robosuite env for ``task`` with RoboMimic's settings (Panda, OSC_POSE delta, 20 Hz)."""
     suite = import_robosuite()
     try:
@@ -78,11 +78,10 @@ def make_robosuite(task: str, offscreen: bool, seed: int | None = None):
             has_offscreen_renderer=offscreen,
             use_camera_obs=False,  # images are rendered on demand, once per step, in the size asked for
             use_object_obs=True,
-            reward_shaping=False,
+            reward_shaping=False,  # sparse: 1 on success, so avg_max_reward is the success rate too
             control_freq=ROBOSUITE_FPS,
             ignore_done=True,  # the gym wrapper owns the horizon
-            hard_reset=False,  # keep the compiled model between episodes (a reload takes ~1 s)
-            seed=seed,
+            hard_reset=False,  # keep the compiled MuJoCo model between episodes instead of rebuilding it
         )
     except Exception as e:
         gl_error = type(e).__module__.startswith("OpenGL") or "GL" in str(e) or "GL" in type(e).__name__

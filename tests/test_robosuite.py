@@ -202,3 +202,16 @@ def test_bad_demo_arguments_are_refused_naming_them(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--task", "NutAssemblySquare", "--root", str(tmp_path / "nut")])
     assert "invalid choice: 'NutAssemblySquare'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("recipe", sorted(Path(__file__).parent.parent.glob("configs/*_robosuite_*.json")), ids=lambda p: p.name)
+def test_robosuite_recipes_decode_to_the_env_type(recipe):
+    import draccus
+    from lerobot.envs.configs import EnvConfig
+
+    section = json.loads(recipe.read_text())
+    env = draccus.decode(EnvConfig, section["env"])
+    task = {"lift": "Lift", "can": "PickPlaceCan"}[recipe.stem.rsplit("_", 1)[1]]
+    assert isinstance(env, RobosuiteEnv) and env.task == task and env.episode_length == TASKS[task].horizon
+    assert section["dataset"]["repo_id"] == f"local/robosuite_{task.lower()}"  # lerobot-sdp-robosuite-demos' default
+    assert section["eval"]["use_async_envs"] is False
