@@ -3,7 +3,8 @@
 # RoboMimic task, side by side, on a CPU budget: the recipes' settings (Chi et al.'s low-dim
 # setting) with a small U-Net (64, 128, 256), batch 64, STEPS steps, one torch thread per run. Each
 # run is then evaluated with lerobot-eval on EVAL_EPISODES (50) episodes of the task, seed 1000,
-# batches of 10 envs, DDPM-100, written to "$OUT/$name.eval/eval_info.json".
+# batches of 10 envs, DDPM-100, written to "$OUT/$name.eval/eval_info.json"; benchmarks/robosuite_summary.py
+# then collects the folder into "$OUT/summary.json" and prints a table.
 #
 #   lerobot-sdp-robosuite-demos --task Lift --n-episodes 200 --root ~/data/robosuite_lift
 #   TASK=lift DATASET_ROOT=~/data/robosuite_lift OUT=~/runs/robosuite STEPS=2000 bash benchmarks/train_robosuite_cpu_budget.sh
