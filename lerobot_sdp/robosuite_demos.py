@@ -17,8 +17,9 @@ so the demonstrations vary; only successful episodes are kept. Frames hold the f
     observation.image              (84, 84, 3) agentview (``--images``; PNG frames)
 
 How these differ from RoboMimic's "PH" demonstrations: they are smooth, fast and unimodal
-(one strategy, straight-line moves at a P-controller's speed, ~45 steps for Lift against
-RoboMimic's ~50), with Gaussian noise instead of a human's hesitations and corrections.
+(one strategy, straight-line moves at a P-controller's pace; 46 steps per Lift episode and 189
+per PickPlaceCan episode here), with Gaussian noise instead of a human's hesitations and
+corrections.
 """
 
 import argparse
