@@ -239,6 +239,14 @@ class RobosuiteEnv(EnvConfig):
             )
 
     @property
+    def package_name(self) -> str:
+        return "lerobot_sdp.robosuite_env"  # imported by LeRobot's create_envs if the gym id is missing
+
+    @property
+    def gym_id(self) -> str:
+        return f"{GYM_NAMESPACE}/{self.task}"
+
+    @property
     def gym_kwargs(self) -> dict:
         return {
             "task": self.task,
@@ -251,10 +259,9 @@ class RobosuiteEnv(EnvConfig):
             "visualization_width": self.visualization_width,
         }
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        kwargs = self.gym_kwargs
-        env_fns = [lambda: RobosuiteGymEnv(**kwargs) for _ in range(n_envs)]
-        vec_cls = gym.vector.AsyncVectorEnv if use_async_envs and n_envs > 1 else gym.vector.SyncVectorEnv
-        extra = {"context": "forkserver"} if vec_cls is gym.vector.AsyncVectorEnv else {}
-        vec = vec_cls(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, **extra)
-        return {self.type: {0: vec}}
+
+# Registered gym ids, so LeRobot's own EnvConfig.create_envs (gym.make, vector env, autoreset) builds them.
+GYM_NAMESPACE = "lerobot_sdp_robosuite"
+for _task in TASKS:
+    if f"{GYM_NAMESPACE}/{_task}" not in gym.registry:
+        gym.register(f"{GYM_NAMESPACE}/{_task}", entry_point=RobosuiteGymEnv, kwargs={"task": _task})
