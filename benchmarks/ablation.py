@@ -95,6 +95,15 @@ VARIANTS = dict(
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=1),
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=2),
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=8),
+        # spike code precision: with tau 0.25 and a hard reset a static input gives nearly one
+        # bit per channel whatever T_S; a soft reset and a longer memory give more levels
+        variant("sigmoid", 1e-3, prediction_type="sample"),
+        variant("atan", 1e-3, prediction_type="sample", surrogate_alpha=1.0),
+        variant("atan", 1e-3, prediction_type="sample", lif_tau=0.5),
+        variant("atan", 1e-3, prediction_type="sample", lif_tau=1.0),
+        variant("atan", 1e-3, prediction_type="sample", lif_reset="soft"),
+        variant("atan", 1e-3, prediction_type="sample", lif_reset="soft", lif_tau=0.5),
+        variant("atan", 1e-3, prediction_type="sample", lif_reset="soft", lif_tau=1.0),
     ]
 )
 

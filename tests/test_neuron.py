@@ -46,6 +46,21 @@ def test_lif_without_reset_would_fire_differently():
     assert lif(_seq([0.4, 0.4])).flatten().tolist() == [0, 1]  # 0.1 + 0.4 >= 0.5
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_soft_reset_keeps_the_charge_above_threshold(fused):
+    # tau = 1, theta = 0.5, soft reset v = u - theta * s, static input 0.3:
+    # u = 0.3 -> 0; 0.6 -> 1 (v = 0.1); 0.4 -> 0; 0.7 -> 1 (v = 0.2); 0.5 -> 1 (v = 0); 0.3 -> 0.
+    # The hard reset would forget the 0.1 and 0.2 and fire at t1 and t3 only. So the spike count
+    # of a static input over T steps is about T x / theta: a multi-level code rather than one bit.
+    x = _seq([0.3] * 6)
+    soft = LIFNode(1, tau=1.0, threshold_init=0.5, reset="soft", fused=fused).double()
+    hard = LIFNode(1, tau=1.0, threshold_init=0.5, reset="hard", fused=fused).double()
+    assert soft(x).flatten().tolist() == [0, 1, 0, 1, 1, 0]
+    assert hard(x).flatten().tolist() == [0, 1, 0, 1, 0, 1]
+    counts = [soft(_seq([v] * 8)).sum().item() for v in (0.1, 0.2, 0.3, 0.4)]
+    assert counts == [1, 3, 4, 6]  # floor(8 x / 0.5), H(0) = 1 counting the exact hits
+
+
 def _spike_grad(surrogate, values, upstream=1.0):
     x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
     s = SurrogateSpike.apply(x, surrogate)
@@ -140,8 +155,9 @@ def test_dl_dm_matches_eq11(surrogate):
 
 
 @pytest.mark.parametrize("surrogate", [make_surrogate(name) for name in SURROGATES], ids=list(SURROGATES))
+@pytest.mark.parametrize("reset", ["hard", "soft"])
 @pytest.mark.parametrize("tau", [0.25, 0.9])
-def test_fused_gradients_identical_to_reference(tau, surrogate):
+def test_fused_gradients_identical_to_reference(tau, surrogate, reset):
     torch.manual_seed(1)
     T, N, C, L = 4, 2, 6, 8
     x = torch.randn(T, N, C, L, dtype=torch.float64) * 0.6 + 0.3
@@ -149,8 +165,8 @@ def test_fused_gradients_identical_to_reference(tau, surrogate):
     g = torch.randn(T, N, C, L, dtype=torch.float64)
     grads = []
     for fn in (
-        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate),
-        lambda x, th: lif_multistep_reference(x, th, tau, surrogate),
+        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate, reset),
+        lambda x, th: lif_multistep_reference(x, th, tau, surrogate, reset),
     ):
         xi = x.clone().requires_grad_()
         mi = m.clone().requires_grad_()
