@@ -95,15 +95,15 @@ VARIANTS = dict(
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=1),
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=2),
         variant("atan", 1e-3, prediction_type="sample", snn_timesteps=8),
-        # spike code precision: with tau 0.25 and a hard reset a static input gives nearly one
-        # bit per channel whatever T_S; a soft reset and a longer memory give more levels
+        # spike code precision: a static input x below threshold charges u towards x / (1 - tau),
+        # so with tau 0.25 only x in [0.75 theta, theta) fires at some steps and not at others:
+        # nearly one bit per channel, whatever T_S. With tau = 1 (no leak) the spike count grades
+        # x over [theta / T_S, theta). The soft-reset rows of ablation_spike_code.json ran on
+        # commit 7d41f39 (lif_reset, not kept).
         variant("sigmoid", 1e-3, prediction_type="sample"),
         variant("atan", 1e-3, prediction_type="sample", surrogate_alpha=1.0),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=0.5),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=1.0),
-        variant("atan", 1e-3, prediction_type="sample", lif_reset="soft"),
-        variant("atan", 1e-3, prediction_type="sample", lif_reset="soft", lif_tau=0.5),
-        variant("atan", 1e-3, prediction_type="sample", lif_reset="soft", lif_tau=1.0),
     ]
 )
 
@@ -223,9 +223,14 @@ def plot(results: list[dict], path: Path, title: str):
     for i, v in enumerate(values):
         ax.text(v * 1.03, i, f"{v:.3f}", va="center", fontsize=7)
     ax.invert_yaxis()
-    ax.set_xscale("log")
-    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    ax.set_xlabel("held-out generated-action MSE (normalized, DDPM-100; log scale, lower is better)")
+    # log scale only where the values span a wide range: on a narrow one, log bars starting at an
+    # arbitrary left edge make a 10% difference look like a tenfold one
+    log = max(values) > 3 * min(values)
+    if log:
+        ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax.set_xlabel("held-out generated-action MSE (normalized, DDPM-100; "
+                  f"{'log' if log else 'linear'} scale, lower is better)")
     ax.tick_params(axis="y", labelsize=7)
     ax.set_title(title + "\ngray: LeRobot's Diffusion (ANN), orange: SDP", fontsize=9)
     fig.tight_layout()

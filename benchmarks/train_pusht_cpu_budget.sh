@@ -7,7 +7,8 @@
 #   DATASET_ROOT=~/data/pusht_keypoints OUT=~/runs STEPS=3000 bash benchmarks/train_pusht_cpu_budget.sh
 #
 # RUNS picks a subset (default: "sdp ann sdp_fixed sdp_ts1 sdp_ts2 sdp_ts8"; also sdp_paper), SEED (1000)
-# the training seed. The ANN recipe matches SDP's training choices (sample prediction, lr 1e-3).
+# the training seed, TRAIN_ARGS extra lerobot-train arguments for every run (e.g. --policy.lif_tau=1.0).
+# The ANN recipe matches SDP's training choices (sample prediction, lr 1e-3).
 # Each run is then evaluated with lerobot-eval: EVAL_EPISODES (50) Push-T episodes, DDPM-100, seed 1000,
 # written to "$OUT/$name.eval/eval_info.json" (EVAL_EPISODES=0 skips it).
 #
@@ -29,7 +30,7 @@ run() {  # name config
     --dataset.repo_id=local/pusht_keypoints --dataset.root="$DATASET_ROOT" \
     --policy.down_dims='[64,128,256]' --policy.diffusion_step_embed_dim=128 \
     --batch_size=64 --steps="$STEPS" --save_freq="$SAVE_FREQ" --log_freq=100 --seed="$SEED" \
-    --env_eval_freq=0 --num_workers=1 --output_dir="$OUT/$1" > "$OUT/$1.log" 2>&1
+    --env_eval_freq=0 --num_workers=1 --output_dir="$OUT/$1" ${TRAIN_ARGS:-} > "$OUT/$1.log" 2>&1
   echo "$1: $STEPS steps in $(( $(date +%s) - start )) s" | tee "$OUT/$1.wall_time"
   [ "$EVAL_EPISODES" -gt 0 ] || return 0
   lerobot-eval --policy.path="$OUT/$1/checkpoints/$(printf %06d "$STEPS")/pretrained_model" \

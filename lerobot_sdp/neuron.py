@@ -5,11 +5,8 @@ The neuron follows the paper's Sec. III-C, one small named step each:
     charge  u[t] = tau * v[t-1] + x[t]                        (Eq. 4)
     fire    s[t] = H(u[t] - theta_c)                           (Eq. 5)
     reset   v[t] = u[t] * (1 - s[t])      (hard reset to 0, the (1 - s[t-1]) factor of Eq. 4)
-       or   v[t] = u[t] - theta_c s[t]    (soft reset by subtraction, not in the paper)
 
-with v[-1] = 0, so membrane state never outlives one forward call. The hard reset forgets the
-charge above threshold; the soft reset keeps it, so that over T_S steps a static input x
-fires about T_S x / theta times (with tau = 1): a (T_S + 1)-level code rather than one bit.
+with v[-1] = 0, so membrane state never outlives one forward call.
 
 Gradients (Eq. 6-11):
 
@@ -169,12 +166,7 @@ def _channel_view(theta: Tensor, ndim: int) -> Tensor:
     return theta.view(1, 1, -1, *([1] * (ndim - 3)))
 
 
-RESETS = ("hard", "soft")
-
-
-def lif_multistep_reference(
-    x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate, reset: str = "hard"
-) -> Tensor:
+def lif_multistep_reference(x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate) -> Tensor:
     """Plain multi-step LIF: x_seq (T, N, C, ...) float currents -> (T, N, C, ...) spikes."""
     theta = _channel_view(theta, x_seq.ndim)[0]
     v = torch.zeros_like(x_seq[0])
@@ -182,14 +174,12 @@ def lif_multistep_reference(
     for x in x_seq:
         u = tau * v + x  # charge
         s = surrogate.spike(u - theta)  # fire
-        v = u * (1 - s) if reset == "hard" else u - theta * s  # reset
+        v = u * (1 - s)  # reset
         spikes.append(s)
     return torch.stack(spikes)
 
 
-def lif_forward_loop(
-    x_seq: Tensor, theta: Tensor, tau: float, u_seq: Tensor | None = None, reset: str = "hard"
-) -> Tensor:
+def lif_forward_loop(x_seq: Tensor, theta: Tensor, tau: float, u_seq: Tensor | None = None) -> Tensor:
     """The T_S loop of charge, fire, reset with three in-place kernels per timestep, no graph.
 
     ``theta`` broadcasts over one timestep (N, C, L). When ``u_seq`` is given, the membrane
@@ -203,40 +193,36 @@ def lif_forward_loop(
         else:
             u = torch.add(x_seq[t], v, alpha=tau, out=None if u_seq is None else u_seq[t])  # charge
         s = torch.ge(u, theta, out=s_seq[t])  # fire
-        if t + 1 < x_seq.shape[0]:  # reset: u * (1 - s) or u - theta * s
-            v = torch.addcmul(u, u if reset == "hard" else theta, s, value=-1.0)
+        if t + 1 < x_seq.shape[0]:
+            v = torch.addcmul(u, u, s, value=-1.0)  # reset: u * (1 - s)
     return s_seq
 
 
 class FusedLIFFunction(torch.autograd.Function):
     """The multi-step LIF as a single autograd node, with hand-written BPTT.
 
-    Backward, with v[t] = u[t] (1 - s[t]) (hard reset) and u[t+1] = tau v[t] + x[t+1]:
+    Backward, with v[t] = u[t] (1 - s[t]) and u[t+1] = tau v[t] + x[t+1]:
 
         dL/dv[t] = tau * dL/du[t+1]
         dL/ds[t] = grad_out[t] - u[t] * dL/dv[t]          (through the reset, like autograd)
         dL/du[t] = dL/ds[t] * S'[t] + (1 - s[t]) * dL/dv[t]
         dL/dx[t] = dL/du[t];  dL/dtheta_c = -sum_{t, n, l} dL/ds[t] * S'[t]
-
-    With the soft reset v[t] = u[t] - theta s[t], u[t] becomes theta_c in dL/ds[t], (1 - s[t])
-    becomes 1 in dL/du[t], and dL/dtheta_c gains -sum s[t] * dL/dv[t].
     """
 
     @staticmethod
-    def forward(ctx, x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate, reset: str = "hard") -> Tensor:
+    def forward(ctx, x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate) -> Tensor:
         u_seq = torch.empty_like(x_seq)
-        s_seq = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], tau, u_seq, reset)
+        s_seq = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], tau, u_seq)
         ctx.save_for_backward(u_seq, s_seq, theta)
-        ctx.tau, ctx.surrogate, ctx.reset = tau, surrogate, reset
+        ctx.tau, ctx.surrogate = tau, surrogate
         return s_seq
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         u_seq, s_seq, theta = ctx.saved_tensors
-        tau, hard = ctx.tau, ctx.reset == "hard"
-        theta_c = _channel_view(theta, u_seq.ndim)[0]
-        surrogate = ctx.surrogate.derivative(u_seq - theta_c)
-        not_fired = 1 - s_seq if hard else None
+        tau = ctx.tau
+        surrogate = ctx.surrogate.derivative(u_seq - _channel_view(theta, u_seq.ndim))
+        not_fired = 1 - s_seq
         grad_x = torch.empty_like(u_seq)
         grad_s = torch.empty_like(u_seq)
         for t in range(u_seq.shape[0] - 1, -1, -1):
@@ -244,19 +230,14 @@ class FusedLIFFunction(torch.autograd.Function):
                 grad_s[t] = grad_out[t]
                 torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
             else:  # grad_x[t + 1] is dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
-                torch.addcmul(grad_out[t], u_seq[t] if hard else theta_c, grad_x[t + 1], value=-tau, out=grad_s[t])
+                torch.addcmul(grad_out[t], u_seq[t], grad_x[t + 1], value=-tau, out=grad_s[t])
                 torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
-                if hard:
-                    grad_x[t].addcmul_(not_fired[t], grad_x[t + 1], value=tau)
-                else:
-                    grad_x[t].add_(grad_x[t + 1], alpha=tau)
+                grad_x[t].addcmul_(not_fired[t], grad_x[t + 1], value=tau)
         grad_theta = None
         if ctx.needs_input_grad[1]:
             reduce_dims = [d for d in range(u_seq.ndim) if d != 2]
             grad_theta = -grad_s.mul_(surrogate).sum(dim=reduce_dims)  # grad_s is not needed after this
-            if not hard and u_seq.shape[0] > 1:  # through v[t] = u[t] - theta s[t]
-                grad_theta -= tau * (s_seq[:-1] * grad_x[1:]).sum(dim=reduce_dims)
-        return grad_x, grad_theta, None, None, None
+        return grad_x, grad_theta, None, None
 
 
 class LIFNode(nn.Module):
@@ -283,15 +264,11 @@ class LIFNode(nn.Module):
         threshold_init: float = 0.5,
         threshold_offset: float = 0.0,
         surrogate: Surrogate | str = "atan",
-        reset: str = "hard",
         fused: bool = True,
     ):
         super().__init__()
         if threshold_mode not in ("lcmt", "fixed"):
             raise ValueError(f"threshold_mode must be 'lcmt' or 'fixed', got {threshold_mode!r}")
-        if reset not in RESETS:
-            raise ValueError(f"reset must be one of {RESETS}, got {reset!r}")
-        self.reset = reset
         self.channels = channels
         self.tau = float(tau)
         self.threshold_mode = threshold_mode
@@ -323,14 +300,14 @@ class LIFNode(nn.Module):
         x_seq = x_seq.float()
         theta = self.threshold.float()
         if not self.fused:
-            spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate, self.reset)
+            spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate)
         elif torch.is_grad_enabled() and (x_seq.requires_grad or theta.requires_grad):
-            spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate, self.reset)
+            spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate)
         else:  # inference: no graph, no stored potentials
-            spikes = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], self.tau, reset=self.reset)
+            spikes = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], self.tau)
         if self.training:  # for the training log; inference skips the extra reduction
             self.firing_rate = spikes.detach().mean()
         return spikes.to(out_dtype)
 
     def extra_repr(self) -> str:
-        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, reset={self.reset!r}, surrogate={self.surrogate}"
+        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, surrogate={self.surrogate}"

@@ -40,7 +40,6 @@ def make_lif(channels: int, config) -> LIFNode:
     return LIFNode(
         channels,
         tau=config.lif_tau,
-        reset=config.lif_reset,
         threshold_mode=config.threshold_mode,
         threshold_init=config.threshold_init,
         threshold_offset=config.threshold_offset,

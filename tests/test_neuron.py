@@ -46,19 +46,19 @@ def test_lif_without_reset_would_fire_differently():
     assert lif(_seq([0.4, 0.4])).flatten().tolist() == [0, 1]  # 0.1 + 0.4 >= 0.5
 
 
-@pytest.mark.parametrize("fused", [True, False])
-def test_soft_reset_keeps_the_charge_above_threshold(fused):
-    # tau = 1, theta = 0.5, soft reset v = u - theta * s, static input 0.3:
-    # u = 0.3 -> 0; 0.6 -> 1 (v = 0.1); 0.4 -> 0; 0.7 -> 1 (v = 0.2); 0.5 -> 1 (v = 0); 0.3 -> 0.
-    # The hard reset would forget the 0.1 and 0.2 and fire at t1 and t3 only. So the spike count
-    # of a static input over T steps is about T x / theta: a multi-level code rather than one bit.
-    x = _seq([0.3] * 6)
-    soft = LIFNode(1, tau=1.0, threshold_init=0.5, reset="soft", fused=fused).double()
-    hard = LIFNode(1, tau=1.0, threshold_init=0.5, reset="hard", fused=fused).double()
-    assert soft(x).flatten().tolist() == [0, 1, 0, 1, 1, 0]
-    assert hard(x).flatten().tolist() == [0, 1, 0, 1, 0, 1]
-    counts = [soft(_seq([v] * 8)).sum().item() for v in (0.1, 0.2, 0.3, 0.4)]
-    assert counts == [1, 3, 4, 6]  # floor(8 x / 0.5), H(0) = 1 counting the exact hits
+@pytest.mark.parametrize("tau", [0.25, 1.0])
+def test_weakest_static_input_that_fires_is_theta_over_the_charge_sum(tau):
+    # A static input x charges u[t] = x (1 + tau + ... + tau^t), so within T_S = 4 steps the
+    # weakest x that fires at all is theta / sum_{k<4} tau^k: 0.5 / 1.328 = 0.376 for the
+    # paper's tau 0.25 and 0.5 / 4 = 0.125 without leak (tau 1). Below that the channel is
+    # silent: with tau 0.25 only x in [0.376, 0.5) is coded by a partial spike count.
+    lif = LIFNode(1, tau=tau, threshold_init=0.5).double()
+    xs = torch.linspace(0.001, 0.6, 600, dtype=torch.float64)
+    counts = lif(xs.view(1, 1, 1, -1).expand(4, 1, 1, -1)).sum(0).flatten()
+    weakest = xs[counts > 0].min().item()
+    expected = 0.5 / sum(tau**k for k in range(4))
+    assert expected <= weakest < expected + 0.001
+    assert counts[xs >= 0.5].eq(4).all()  # at or above threshold: a spike every step
 
 
 def _spike_grad(surrogate, values, upstream=1.0):
@@ -155,9 +155,8 @@ def test_dl_dm_matches_eq11(surrogate):
 
 
 @pytest.mark.parametrize("surrogate", [make_surrogate(name) for name in SURROGATES], ids=list(SURROGATES))
-@pytest.mark.parametrize("reset", ["hard", "soft"])
-@pytest.mark.parametrize("tau", [0.25, 0.9])
-def test_fused_gradients_identical_to_reference(tau, surrogate, reset):
+@pytest.mark.parametrize("tau", [0.25, 0.9, 1.0])
+def test_fused_gradients_identical_to_reference(tau, surrogate):
     torch.manual_seed(1)
     T, N, C, L = 4, 2, 6, 8
     x = torch.randn(T, N, C, L, dtype=torch.float64) * 0.6 + 0.3
@@ -165,8 +164,8 @@ def test_fused_gradients_identical_to_reference(tau, surrogate, reset):
     g = torch.randn(T, N, C, L, dtype=torch.float64)
     grads = []
     for fn in (
-        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate, reset),
-        lambda x, th: lif_multistep_reference(x, th, tau, surrogate, reset),
+        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate),
+        lambda x, th: lif_multistep_reference(x, th, tau, surrogate),
     ):
         xi = x.clone().requires_grad_()
         mi = m.clone().requires_grad_()
