@@ -104,10 +104,6 @@ VARIANTS = dict(
         variant("atan", 1e-3, prediction_type="sample", surrogate_alpha=1.0),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=0.5),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=1.0),
-        # what the blocks pass on: the paper's spikes, or MS-ResNet's float membrane shortcut,
-        # which takes the surrogate derivatives off the identity path
-        variant("atan", 1e-3, prediction_type="sample", shortcut="membrane"),
-        variant("atan", 1e-3, prediction_type="sample", shortcut="membrane", lif_tau=1.0),
     ]
 )
 

@@ -10,7 +10,6 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from lerobot_sdp.neuron import SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
-SHORTCUTS = ("spike", "membrane")
 
 
 @PreTrainedConfig.register_subclass("sdp")
@@ -58,11 +57,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             (the paper's w is 0.5).
         surrogate_alpha: sharpness of ``"atan"`` / ``"sigmoid"``; None takes spikingjelly's
             default (2 and 4, both a peak derivative of 1).
-        shortcut: what the residual blocks pass on. ``"spike"`` is the paper's Fig. 3(c): the
-            residual sum is taken on floats before each block's output LIF, and blocks exchange
-            spikes. ``"membrane"`` is MS-ResNet's membrane shortcut (Hu et al.), not in the
-            paper: the LIF moves to the block's input, blocks exchange the float sums, and the
-            identity shortcut carries them past every LIF. Every conv still receives spikes.
         threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
             group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
     """
@@ -99,7 +93,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate_window: float = 0.5
     surrogate_alpha: float | None = None
     threshold_lr: float | None = None
-    shortcut: str = "spike"
 
     def __post_init__(self):
         super().__post_init__()
@@ -130,8 +123,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`surrogate_window` must be > 0, got {self.surrogate_window}.")
         if self.surrogate_alpha is not None and not self.surrogate_alpha > 0.0:
             raise ValueError(f"`surrogate_alpha` must be > 0 or None, got {self.surrogate_alpha}.")
-        if self.shortcut not in SHORTCUTS:
-            raise ValueError(f"`shortcut` must be one of {SHORTCUTS}, got {self.shortcut!r}.")
         if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
         for dim in self.down_dims:

@@ -5,21 +5,13 @@
         ──► [cat skip, ResBlock, ResBlock, Upsample] per level ──► ConvNormLIF
         ──► TemporalDecodingBlock ──► noise estimate (B, H, A)
 
-With ``shortcut="spike"`` (the paper), every tensor passed between blocks, skip connections
-included, is binary {0, 1} of shape (T_S, B, C, L). Residuals follow the paper's Fig. 3(c): the
-sum is taken on float conv outputs before the block's output LIF node, never on two spike
-tensors (Fig. 3(b), which would give ternary values).
+Every tensor passed between blocks, skip connections included, is binary {0, 1} of shape
+(T_S, B, C, L). Inside a block, T_S is folded into the batch for the convs, GroupNorms and
+FiLM; only the LIF membrane update walks over T_S. The diffusion-step + observation
+condition is float: it is embedded once per call and broadcast over T_S.
 
-With ``shortcut="membrane"`` (MS-ResNet's membrane shortcut, Hu et al., not in the paper), the
-LIF node moves from a block's output to its input: blocks pass the float pre-LIF sums, and the
-identity shortcut carries them past the block's LIF nodes, as an ANN's residual stream does.
-Every conv still receives spikes (the encoding conv excepted), so the energy accounting is
-unchanged, and no two spike tensors are ever summed; but the gradient reaching the first blocks
-no longer passes one surrogate derivative per block on the way.
-
-Inside a block, T_S is folded into the batch for the convs, GroupNorms and FiLM; only the LIF
-membrane update walks over T_S. The diffusion-step + observation condition is float: it is
-embedded once per call and broadcast over T_S.
+Residuals follow the paper's Fig. 3(c): the sum is taken on float conv outputs before the
+LIF node, never on two spike tensors (Fig. 3(b), which would give ternary values).
 """
 
 import torch
@@ -56,24 +48,17 @@ def make_lif(channels: int, config) -> LIFNode:
 
 
 class ConvNormLIF(nn.Module):
-    """Spikes -> conv -> GroupNorm -> LIF -> spikes; the conv may down- or up-sample.
+    """Spikes -> conv -> GroupNorm -> LIF -> spikes; the conv may down- or up-sample."""
 
-    With ``shortcut="membrane"`` the LIF comes first: float -> LIF -> conv -> GroupNorm -> float.
-    The conv keeps its channel count, so the LIF has ``channels`` either way.
-    """
-
-    def __init__(self, conv: nn.Module, channels: int, config):
+    def __init__(self, conv: nn.Module, out_channels: int, config):
         super().__init__()
-        self.lif_first = config.shortcut == "membrane"
         self.conv = conv
-        self.norm = nn.GroupNorm(config.n_groups, channels)
-        self.lif = make_lif(channels, config)
+        self.norm = nn.GroupNorm(config.n_groups, out_channels)
+        self.lif = make_lif(out_channels, config)
 
-    def forward(self, x: Tensor) -> Tensor:
-        t = x.shape[0]
-        if self.lif_first:
-            return unfold_time(self.norm(self.conv(fold_time(self.lif(x)))), t)
-        return self.lif(unfold_time(self.norm(self.conv(fold_time(x))), t))
+    def forward(self, spikes: Tensor) -> Tensor:
+        t = spikes.shape[0]
+        return self.lif(unfold_time(self.norm(self.conv(fold_time(spikes))), t))
 
 
 class SpikingConditionalResidualBlock1d(nn.Module):
@@ -81,9 +66,6 @@ class SpikingConditionalResidualBlock1d(nn.Module):
 
     The residual is the block input through a 1x1 conv and GN (identity when the channel
     count does not change), added to conv2's float output before the final LIF (Fig. 3(c)).
-    With ``shortcut="membrane"`` the block takes and returns the float stream instead:
-    LIF -> conv1 -> GN -> FiLM -> LIF -> conv2 -> GN, + x (or the 1x1 conv of the input
-    spikes), no output LIF.
 
     Two initialisation choices, not in the paper, keep the deep binary network trainable
     (``benchmarks/ablation.py``, README "What makes SDP train"): FiLM scales as (1 + scale),
@@ -103,8 +85,6 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         self.use_film_scale_modulation = config.use_film_scale_modulation
         self.conv1 = nn.Conv1d(in_channels, out_channels, k, padding=k // 2)
         self.norm1 = nn.GroupNorm(config.n_groups, out_channels)
-        membrane = config.shortcut == "membrane"
-        self.lif_in = make_lif(in_channels, config) if membrane else None
         cond_channels = out_channels * 2 if self.use_film_scale_modulation else out_channels
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cond_channels))
         self.lif1 = make_lif(out_channels, config)
@@ -116,13 +96,13 @@ class SpikingConditionalResidualBlock1d(nn.Module):
             if in_channels != out_channels
             else nn.Identity()
         )
-        self.lif_out = None if membrane else make_lif(out_channels, config)
+        self.lif_out = make_lif(out_channels, config)
 
-    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
-        """x (T, B, C_in, L), cond (B, cond_dim) -> (T, B, C_out, L); spikes, or floats with the membrane shortcut."""
-        t = x.shape[0]
-        spikes = fold_time(x if self.lif_in is None else self.lif_in(x))
-        h = unfold_time(self.norm1(self.conv1(spikes)), t)
+    def forward(self, spikes: Tensor, cond: Tensor) -> Tensor:
+        """spikes (T, B, C_in, L), cond (B, cond_dim) -> spikes (T, B, C_out, L)."""
+        t = spikes.shape[0]
+        x = fold_time(spikes)
+        h = unfold_time(self.norm1(self.conv1(x)), t)
         film = self.cond_encoder(cond).unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
         if self.use_film_scale_modulation:
             scale, bias = film.chunk(2, dim=1)
@@ -130,9 +110,8 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         else:
             h = h + film
         h = self.lif1(h)
-        residual = fold_time(x) if isinstance(self.residual_conv, nn.Identity) else self.residual_conv(spikes)
-        h = unfold_time(self.norm2(self.conv2(fold_time(h))) + residual, t)
-        return h if self.lif_out is None else self.lif_out(h)
+        h = self.norm2(self.conv2(fold_time(h))) + self.residual_conv(x)
+        return self.lif_out(unfold_time(h, t))
 
 
 class TemporalEncodingBlock(nn.Module):
@@ -140,8 +119,6 @@ class TemporalEncodingBlock(nn.Module):
 
     The input is the same at every SNN timestep, so conv and GroupNorm are computed once
     and the float current is repeated over T_S; the LIF then turns it into a spike train.
-    With ``shortcut="membrane"`` the repeated current is the output: the first block's input
-    LIF spikes it.
     """
 
     def __init__(self, action_dim: int, out_channels: int, config):
@@ -150,12 +127,11 @@ class TemporalEncodingBlock(nn.Module):
         self.snn_timesteps = config.snn_timesteps
         self.conv = nn.Conv1d(action_dim, out_channels, k, padding=k // 2)
         self.norm = nn.GroupNorm(config.n_groups, out_channels)
-        self.lif = None if config.shortcut == "membrane" else make_lif(out_channels, config)
+        self.lif = make_lif(out_channels, config)
 
     def forward(self, x: Tensor) -> Tensor:
         current = self.norm(self.conv(x))
-        current = current.unsqueeze(0).expand(self.snn_timesteps, *current.shape)
-        return current if self.lif is None else self.lif(current)
+        return self.lif(current.unsqueeze(0).expand(self.snn_timesteps, *current.shape))
 
 
 class TemporalDecodingBlock(nn.Module):
@@ -224,8 +200,6 @@ class SpikingConditionalUnet1d(nn.Module):
 
         k = config.kernel_size
         self.final_conv = ConvNormLIF(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
-        # the decoding block reads spikes: with the membrane shortcut, the stream is spiked once more
-        self.final_lif = make_lif(dims[0], config) if config.shortcut == "membrane" else nn.Identity()
         self.decoder = TemporalDecodingBlock(dims[0], action_dim, config.snn_timesteps)
 
     def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
@@ -235,24 +209,24 @@ class SpikingConditionalUnet1d(nn.Module):
             cond = torch.cat([cond, global_cond], dim=-1)
 
         # gradient_checkpointing, as LeRobot's U-Net: each residual block keeps only its input
-        # and recomputes its currents, spikes and membrane potentials in backward.
+        # spikes and recomputes its currents, spikes and membrane potentials in backward.
         use_gc = self.config.gradient_checkpointing and self.training and torch.is_grad_enabled()
 
-        def block(resnet, h):
-            return checkpoint(resnet, h, cond, use_reentrant=False) if use_gc else resnet(h, cond)
+        def block(resnet, spikes):
+            return checkpoint(resnet, spikes, cond, use_reentrant=False) if use_gc else resnet(spikes, cond)
 
-        h = self.encoder(x.transpose(1, 2))  # spikes, or the float stream with the membrane shortcut
+        spikes = self.encoder(x.transpose(1, 2))
         skips = []
         for resnet, resnet2, downsample in self.down_modules:
-            h = block(resnet2, block(resnet, h))
-            skips.append(h)
-            h = downsample(h)
+            spikes = block(resnet2, block(resnet, spikes))
+            skips.append(spikes)
+            spikes = downsample(spikes)
         for resnet in self.mid_modules:
-            h = block(resnet, h)
+            spikes = block(resnet, spikes)
         for resnet, resnet2, upsample in self.up_modules:
-            h = torch.cat([h, skips.pop()], dim=2)
-            h = upsample(block(resnet2, block(resnet, h)))
-        return self.decoder(self.final_lif(self.final_conv(h))).transpose(1, 2)
+            spikes = torch.cat([spikes, skips.pop()], dim=2)
+            spikes = upsample(block(resnet2, block(resnet, spikes)))
+        return self.decoder(self.final_conv(spikes)).transpose(1, 2)
 
     def lif_nodes(self) -> list[tuple[str, LIFNode]]:
         """Every LIF layer with its qualified name, in forward order."""

@@ -122,9 +122,8 @@ def _obs_batches(n=2, batch_size=3):
     return out
 
 
-@pytest.mark.parametrize("shortcut", ["spike", "membrane"])
-def test_measured_firing_rates_lie_in_unit_interval_and_energy_follows_eq12_13(shortcut):
-    policy = _policy(shortcut=shortcut)
+def test_measured_firing_rates_lie_in_unit_interval_and_energy_follows_eq12_13():
+    policy = _policy()
     report = measure_energy(policy, _obs_batches(), progress=False)
     spike_rows = [r for r in report.snn_layers if r.kind == "spike"]
     assert len(spike_rows) > 20

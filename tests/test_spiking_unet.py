@@ -45,10 +45,8 @@ def test_output_shape_matches_ann_unet():
     assert unet(x, t, cond).shape == ann(x, t, cond).shape == x.shape
 
 
-@pytest.mark.parametrize("shortcut", ["spike", "membrane"])
-def test_every_conv_but_the_encoding_conv_sees_only_spikes(shortcut):
-    """With the membrane shortcut too: the float stream goes into an LIF before any conv."""
-    unet, config = _unet(shortcut=shortcut)
+def test_every_conv_but_the_encoding_conv_sees_only_spikes():
+    unet, config = _unet()
     seen, failures = [], []
 
     def check(name):
@@ -88,29 +86,6 @@ def test_blocks_pass_binary_spikes_and_residual_sum_is_float_before_lif():
     # is real-valued, not the {0, 1, 2} of a spike + spike sum (Fig. 3(b)).
     assert lif_inputs and all(not _is_binary(i) for i in lif_inputs)
     assert all(i.unique().numel() > 3 for i in lif_inputs)
-
-
-@pytest.mark.parametrize("shortcut", ["spike", "membrane"])
-def test_identity_shortcut_with_a_silent_branch(shortcut):
-    """conv2's GroupNorm at gain 0 silences a block's branch. With the paper's shortcut the block
-    is then LIF(x) and the gradient to x passes a surrogate derivative; with the membrane
-    shortcut it is x itself, float, and the gradient passes unchanged: no LIF on the identity path."""
-    torch.manual_seed(0)
-    config = small_config(shortcut=shortcut)
-    block = SpikingConditionalResidualBlock1d(32, 32, 8, config)
-    nn.init.zeros_(block.norm2.weight)
-    nn.init.zeros_(block.norm2.bias)
-    x = torch.randn(4, 3, 32, 16) if shortcut == "membrane" else (torch.rand(4, 3, 32, 16) > 0.5).float()
-    x.requires_grad_(True)
-    out = block(x, torch.randn(3, 8))
-    upstream = torch.randn_like(out)
-    (out * upstream).sum().backward()
-    if shortcut == "membrane":
-        assert torch.equal(out, x) and not _is_binary(out)
-        assert torch.equal(x.grad, upstream)
-    else:
-        assert _is_binary(out) and torch.equal(out, x.detach())  # a spike in, u >= 1 > theta, a spike out
-        assert x.grad.abs().max() < 0.5 * upstream.abs().max()  # scaled by the surrogate derivative
 
 
 def test_all_lif_layers_run_for_snn_timesteps():
@@ -184,16 +159,8 @@ def test_no_block_is_frozen(surrogate, mode, init, offset):
     assert _frozen_tensors(policy) == []
 
 
-@pytest.mark.parametrize("surrogate", list(SURROGATES))
-def test_no_block_is_frozen_with_the_membrane_shortcut(surrogate):
-    torch.manual_seed(0)
-    policy = SpikingDiffusionPolicy(small_config(surrogate=surrogate, shortcut="membrane"))
-    assert _frozen_tensors(policy) == []
-
-
-@pytest.mark.parametrize("shortcut", ["spike", "membrane"])
-def test_gradients_reach_every_parameter_including_thresholds(shortcut):
-    unet, _ = _unet(shortcut=shortcut)
+def test_gradients_reach_every_parameter_including_thresholds():
+    unet, _ = _unet()
     unet(*_inputs()).pow(2).mean().backward()
     dead = [n for n, p in unet.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or not p.grad.any()]
     assert dead == []
