@@ -104,8 +104,6 @@ VARIANTS = dict(
         variant("atan", 1e-3, prediction_type="sample", surrogate_alpha=1.0),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=0.5),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=1.0),
-        variant("atan", 1e-3, prediction_type="sample", parametrization="edm"),
-        variant("atan", 1e-3, prediction_type="sample", parametrization="edm", sigma_data=0.25),
     ]
 )
 

@@ -57,9 +57,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             (the paper's w is 0.5).
         surrogate_alpha: sharpness of ``"atan"`` / ``"sigmoid"``; None takes spikingjelly's
             default (2 and 4, both a peak derivative of 1).
-        parametrization: ``"direct"``: the U-Net's output is the prediction. ``"edm"`` (Karras et
-            al.'s preconditioning, needs ``prediction_type="sample"``): the clean action is
-            c_skip(t) x_t / sqrt(alpha_bar) + c_out(t) F, in float, with ``sigma_data``.
         threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
             group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
     """
@@ -96,8 +93,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate_window: float = 0.5
     surrogate_alpha: float | None = None
     threshold_lr: float | None = None
-    parametrization: str = "direct"
-    sigma_data: float = 0.5
 
     def __post_init__(self):
         super().__post_init__()
@@ -128,10 +123,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`surrogate_window` must be > 0, got {self.surrogate_window}.")
         if self.surrogate_alpha is not None and not self.surrogate_alpha > 0.0:
             raise ValueError(f"`surrogate_alpha` must be > 0 or None, got {self.surrogate_alpha}.")
-        if self.parametrization not in ("direct", "edm"):
-            raise ValueError(f"`parametrization` must be 'direct' or 'edm', got {self.parametrization!r}.")
-        if self.parametrization == "edm" and self.prediction_type != "sample":
-            raise ValueError("`parametrization='edm'` gives a clean-action prediction: it needs prediction_type='sample'.")
         if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
         for dim in self.down_dims:

@@ -201,7 +201,6 @@ class SpikingConditionalUnet1d(nn.Module):
         k = config.kernel_size
         self.final_conv = ConvNormLIF(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
         self.decoder = TemporalDecodingBlock(dims[0], action_dim, config.snn_timesteps)
-        self.register_buffer("alphas_cumprod", None, persistent=False)  # set by the policy, for "edm"
 
     def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
         """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim)."""
@@ -227,14 +226,7 @@ class SpikingConditionalUnet1d(nn.Module):
         for resnet, resnet2, upsample in self.up_modules:
             spikes = torch.cat([spikes, skips.pop()], dim=2)
             spikes = upsample(block(resnet2, block(resnet, spikes)))
-        out = self.decoder(self.final_conv(spikes)).transpose(1, 2)
-        if self.config.parametrization == "edm":
-            ab = self.alphas_cumprod[torch.as_tensor(timestep, device=x.device).expand(x.shape[0])].to(x.dtype)
-            ab = ab.view(-1, 1, 1)
-            sd2 = self.config.sigma_data ** 2
-            denom = 1 - ab + sd2 * ab
-            out = sd2 * ab.sqrt() / denom * x + self.config.sigma_data * ((1 - ab) / denom).sqrt() * out
-        return out
+        return self.decoder(self.final_conv(spikes)).transpose(1, 2)
 
     def lif_nodes(self) -> list[tuple[str, LIFNode]]:
         """Every LIF layer with its qualified name, in forward order."""
