@@ -21,6 +21,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetad
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 import lerobot_sdp  # noqa: F401  (registers "sdp")
+from validation_mse import parse_episodes  # this directory's sibling script
 
 
 @torch.no_grad()
@@ -60,8 +61,7 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("outputs/loss_by_timestep"))
     args = parser.parse_args()
-    first, _, last = args.episodes.partition("-")
-    episodes = list(range(int(first), int(last or first) + 1))
+    episodes = parse_episodes(args.episodes)
     for run in args.runs:
         if not (run / "checkpoints" / "last" / "pretrained_model").is_dir():
             parser.error(f"{run} has no checkpoints/last/pretrained_model (is it a lerobot-train output dir?)")
