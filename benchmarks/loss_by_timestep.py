@@ -42,10 +42,10 @@ def loss_by_timestep(model_dir: Path, repo_id: str, root: str, episodes: list[in
         cond = model._prepare_global_conditioning(batch)
         action = batch["action"]
         noise = torch.randn(action.shape, generator=g)
+        target = action if config.prediction_type == "sample" else noise
         for t in timesteps:
             steps = torch.full((len(action),), t, dtype=torch.long)
             pred = model.unet(model.noise_scheduler.add_noise(action, noise, steps), steps, global_cond=cond)
-            target = action if config.prediction_type == "sample" else noise
             totals[t] += ((pred - target) ** 2).mean().item() * len(action)
         count += len(action)
     return {t: totals[t] / count for t in timesteps}
