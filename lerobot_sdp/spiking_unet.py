@@ -22,10 +22,6 @@ from torch import Tensor, nn
 from lerobot_sdp.neuron import LIFNode, make_surrogate
 
 
-# conv2's GroupNorm gain at init (SpikingConditionalResidualBlock1d), measured in benchmarks/ablation.py
-RESIDUAL_BRANCH_INIT_GAIN = 0.1
-
-
 def fold_time(x: Tensor) -> Tensor:
     """(T, B, ...) -> (T * B, ...)."""
     return x.flatten(0, 1)
@@ -66,16 +62,10 @@ class SpikingConditionalResidualBlock1d(nn.Module):
 
     The residual is the block input through a 1x1 conv and GN (identity when the channel
     count does not change), added to conv2's float output before the final LIF (Fig. 3(c)).
-
-    Two initialisation choices, not in the paper, keep the deep binary network trainable
-    (``benchmarks/ablation.py``, README "What makes SDP train"): FiLM scales as (1 + scale),
-    so conv1's path starts open rather than multiplied by ~0 (an ANN recovers from that, a
-    silent LIF layer does not); and conv2's GroupNorm starts at a small gain
-    (:data:`RESIDUAL_BRANCH_INIT_GAIN`), so each block starts close to LIF(residual(x)).
-    The gain must not be 0: the output LIF would then see u in {0, 1} only, and a compact
-    surrogate window that covers neither 0 - theta nor 1 - theta (Eq. 7's for theta < 0.5)
-    freezes the whole block for good; 0 also cuts the first backward pass off from conv1,
-    FiLM and conv2. PyTorch's default gain 1 trains worse.
+    FiLM is Chi et al.'s, scale * h + bias, and every GroupNorm keeps PyTorch's init: an
+    earlier SDP scaled by (1 + scale) and started conv2's GroupNorm at gain 0.1, which made the
+    network's generated actions about twice as far off on held-out Push-T at the same budget
+    (``benchmarks/ablation.py``, README "What makes SDP train").
     """
 
     def __init__(self, in_channels: int, out_channels: int, cond_dim: int, config):
@@ -90,7 +80,6 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         self.lif1 = make_lif(out_channels, config)
         self.conv2 = nn.Conv1d(out_channels, out_channels, k, padding=k // 2)
         self.norm2 = nn.GroupNorm(config.n_groups, out_channels)
-        nn.init.constant_(self.norm2.weight, RESIDUAL_BRANCH_INIT_GAIN)
         self.residual_conv = (
             nn.Sequential(nn.Conv1d(in_channels, out_channels, 1), nn.GroupNorm(config.n_groups, out_channels))
             if in_channels != out_channels
@@ -106,7 +95,7 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         film = self.cond_encoder(cond).unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
         if self.use_film_scale_modulation:
             scale, bias = film.chunk(2, dim=1)
-            h = torch.addcmul(bias + h, h, scale)  # (1 + scale) * h + bias
+            h = torch.addcmul(bias, h, scale)  # scale * h + bias
         else:
             h = h + film
         h = self.lif1(h)
