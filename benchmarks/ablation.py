@@ -19,6 +19,11 @@ episodes 196-205:
 The optimizer and LR schedule are the config's own presets (Adam, cosine), with the warmup
 scaled to the budget (``--warmup``). Writes ``ablation.json`` and ``ablation.png`` to
 ``--output``.
+
+The rows in ``benchmarks/results/ablation*.json`` ran before SDP's residual block took Chi et
+al.'s FiLM (scale * h + bias instead of (1 + scale) * h + bias, commit ``fd020fd``); rerun on
+later code, the same variant names give other numbers. ``architecture_screen.py`` compares the
+two block forms.
 """
 
 import argparse
@@ -83,7 +88,7 @@ VARIANTS = dict(
         variant("atan", 1e-3, 0.0, threshold_mode="fixed"),
         variant("atan", 1e-3, 0.0, prediction_type="sample"),
         variant("atan", 1e-3, 0.0, lif_tau=0.5),
-        # on the shipped init (gain 0.1); rect lr1e-4 is configs/sdp_pusht_keypoints_paper.json
+        # on the init SDP shipped until fd020fd (gain 0.1); rect lr1e-4 is configs/sdp_pusht_keypoints_paper.json
         variant("rect", 1e-4),
         variant("rect_symmetric", 1e-3),
         variant("triangle", 1e-3),

@@ -68,9 +68,6 @@ def test_every_conv_but_the_encoding_conv_sees_only_spikes():
 
 def test_blocks_pass_binary_spikes_and_residual_sum_is_float_before_lif():
     unet, config = _unet()
-    for module in unet.modules():  # conv2's GN starts at a small gain; give it a trained-like one
-        if isinstance(module, SpikingConditionalResidualBlock1d):
-            nn.init.normal_(module.norm2.weight)
     block_outputs, lif_inputs = [], []
     for module in unet.modules():
         if isinstance(module, (SpikingConditionalResidualBlock1d, ConvNormLIF)):
@@ -86,6 +83,31 @@ def test_blocks_pass_binary_spikes_and_residual_sum_is_float_before_lif():
     # is real-valued, not the {0, 1, 2} of a spike + spike sum (Fig. 3(b)).
     assert lif_inputs and all(not _is_binary(i) for i in lif_inputs)
     assert all(i.unique().numel() > 3 for i in lif_inputs)
+
+
+def test_film_is_chi_et_al_scale_times_h_plus_bias():
+    """The condition scales conv1's normalized output and shifts it: scale * h + bias, as in
+    Chi et al.'s block, not (1 + scale) * h + bias, which measured about twice the held-out
+    action MSE (README "What makes SDP train"). With scale 0 the LIF sees only the bias, and
+    with scale 1 and bias 0 it sees GN(conv1(x)) unchanged."""
+    torch.manual_seed(0)
+    config = small_config()
+    block = SpikingConditionalResidualBlock1d(16, 32, cond_dim=8, config=config)
+    assert torch.equal(block.norm2.weight, torch.ones(32))  # PyTorch's init, not a small gain
+    spikes = (torch.rand(4, 3, 16, 12) < 0.3).float()
+    seen = []
+    block.lif1.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
+    linear = block.cond_encoder[-1]
+    bias = torch.linspace(-1.0, 1.0, 32)
+    with torch.no_grad():
+        linear.weight.zero_()
+        linear.bias.copy_(torch.cat([torch.zeros(32), bias]))
+        block(spikes, torch.randn(3, 8))
+        assert torch.allclose(seen[-1], bias.view(1, 1, 32, 1).expand_as(seen[-1]))
+        linear.bias.copy_(torch.cat([torch.ones(32), torch.zeros(32)]))
+        block(spikes, torch.randn(3, 8))
+        h = block.norm1(block.conv1(spikes.flatten(0, 1))).view(4, 3, 32, 12)
+        assert torch.allclose(seen[-1], h, atol=1e-6)
 
 
 def test_all_lif_layers_run_for_snn_timesteps():
