@@ -57,7 +57,7 @@ def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int]
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", nargs="+", type=Path, required=True, help="lerobot-train output dirs")
+    parser.add_argument("--runs", nargs="*", type=Path, default=[], help="lerobot-train output dirs")
     parser.add_argument("--dataset.repo_id", dest="repo_id", default="local/pusht_keypoints")
     parser.add_argument("--dataset.root", dest="root", required=True)
     parser.add_argument("--episodes", default="196-205", help="held-out episodes, e.g. 196-205")
@@ -67,6 +67,8 @@ def main():
     parser.add_argument("--keep", nargs="*", default=[],
                         help="run names whose curves to keep from --output's validation_mse.json instead of recomputing")
     args = parser.parse_args()
+    if not args.runs and not args.keep:
+        parser.error("name --runs to score, --keep curves to redraw, or both")
     episodes = parse_episodes(args.episodes)
     results = {}
     if args.keep:
@@ -92,13 +94,15 @@ def main():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, curve in results.items():
-        ax.plot([c["step"] for c in curve], [c["mse"] for c in curve], marker="o", label=name)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colors = plt.cm.tab20.colors  # one colour per run up to 20, where the default cycle repeats after 10
+    for i, (name, curve) in enumerate(results.items()):
+        ax.plot([c["step"] for c in curve], [c["mse"] for c in curve], marker="o", label=name,
+                color=colors[i % len(colors)])
     ax.set_xlabel("training step")
     ax.set_ylabel("validation action MSE (normalized)")
     ax.set_title(f"Push-T held-out episodes {args.episodes}")
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
     fig.savefig(args.output / "validation_mse.png", dpi=120)
     print(f"wrote {args.output / 'validation_mse.json'} and validation_mse.png")
