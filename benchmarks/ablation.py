@@ -109,8 +109,6 @@ VARIANTS = dict(
         variant("atan", 1e-3, prediction_type="sample", surrogate_alpha=1.0),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=0.5),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=1.0),
-        variant("atan", 1e-3, prediction_type="sample", encoder_norm="none"),
-        variant("atan", 1e-3, prediction_type="sample", encoder_norm="batch"),
     ]
 )
 

@@ -447,6 +447,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--e-ac-pj", type=float, default=None, help="override E_AC (pJ per accumulate)")
     parser.add_argument("--e-mac-pj", type=float, default=None, help="override E_MAC (pJ per multiply-accumulate)")
     parser.add_argument("--output-dir", type=Path, default=Path("outputs/energy"))
+    parser.add_argument("--seed", type=int, default=0, help="seeds the frames drawn and the diffusion noise")
     args = parser.parse_args(argv)
 
     import lerobot_sdp  # noqa: F401  (registers "sdp")
@@ -458,7 +459,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.num_inference_steps is not None:
         policy.diffusion.num_inference_steps = args.num_inference_steps
     preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=args.policy_path)
-    batches = load_batches(policy, preprocessor, args.repo_id, args.root, args.n_batches, args.batch_size)
+    batches = load_batches(policy, preprocessor, args.repo_id, args.root, args.n_batches, args.batch_size, args.seed)
+    torch.manual_seed(args.seed)  # the sampling noise sets the firing rates: same seed, same report
     report = measure_energy(policy, batches, args.preset, args.e_ac_pj, args.e_mac_pj)
     print(report.table())
     args.output_dir.mkdir(parents=True, exist_ok=True)

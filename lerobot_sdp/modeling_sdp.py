@@ -11,9 +11,10 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
 * observations that are missing, of the wrong shape or dtype, or hold NaN or inf, and
   non-finite generated actions, raise naming the key instead of reaching a robot;
 * ``from_pretrained`` refuses checkpoints that are not ``"sdp"``, unreadable (truncated)
-  weight files, and weights that do not fit the configured architecture, naming the file
+  weight files, weights that do not fit the configured architecture, naming the file
   and the missing, unexpected or mis-shaped keys (LeRobot's own loader is ``strict=False``
-  and would run half-loaded).
+  and would run half-loaded), and weights saved with the residual block before commit
+  ``fd020fd``, which fit its shapes but meant another FiLM.
 """
 
 import torch
@@ -167,6 +168,13 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             raise ValueError(f"cannot read the weights file {model_file}: {e}") from e
         except RuntimeError as e:  # shape mismatches
             raise ValueError(f"weights in {model_file} do not fit the configured SDP architecture: {e}") from e
+        if any(".cond_encoder." in key for key in unexpected):
+            raise ValueError(
+                f"weights in {model_file} were saved by an SDP before commit fd020fd, whose FiLM layers "
+                "were named `cond_encoder` and (from commit fbc0b4d) computed (1 + scale) * h + bias; "
+                "this release's `film` layers compute scale * h + bias, so the weights would run as "
+                "another network. Retrain the policy with this release."
+            )
         if missing or unexpected:
             raise ValueError(
                 f"weights in {model_file} do not fit the configured SDP architecture.\n"

@@ -65,7 +65,7 @@ class SpikingConditionalResidualBlock1d(nn.Module):
     FiLM is Chi et al.'s, scale * h + bias, and every GroupNorm keeps PyTorch's init: an
     earlier SDP scaled by (1 + scale) and started conv2's GroupNorm at gain 0.1, which made the
     network's generated actions about twice as far off on held-out Push-T at the same budget
-    (``benchmarks/ablation.py``, README "What makes SDP train").
+    (``benchmarks/architecture_screen.py``, README "The residual block around the spikes").
     """
 
     def __init__(self, in_channels: int, out_channels: int, cond_dim: int, config):
@@ -76,7 +76,9 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         self.conv1 = nn.Conv1d(in_channels, out_channels, k, padding=k // 2)
         self.norm1 = nn.GroupNorm(config.n_groups, out_channels)
         cond_channels = out_channels * 2 if self.use_film_scale_modulation else out_channels
-        self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cond_channels))
+        # Not LeRobot's name (cond_encoder): checkpoints of the (1 + scale) block fit these shapes
+        # but compute another function; under a new name they fail to load instead of running.
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cond_channels))
         self.lif1 = make_lif(out_channels, config)
         self.conv2 = nn.Conv1d(out_channels, out_channels, k, padding=k // 2)
         self.norm2 = nn.GroupNorm(config.n_groups, out_channels)
@@ -92,7 +94,7 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         t = spikes.shape[0]
         x = fold_time(spikes)
         h = unfold_time(self.norm1(self.conv1(x)), t)
-        film = self.cond_encoder(cond).unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
+        film = self.film(cond).unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
         if self.use_film_scale_modulation:
             scale, bias = film.chunk(2, dim=1)
             h = torch.addcmul(bias, h, scale)  # scale * h + bias

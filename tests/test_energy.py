@@ -133,7 +133,7 @@ def test_measured_firing_rates_lie_in_unit_interval_and_energy_follows_eq12_13()
         assert len(r.firing_rate_per_timestep) == 4
     assert any(r.firing_rate > 0 for r in spike_rows)
     float_rows = {r.name for r in report.snn_layers if r.kind == "float"}
-    assert "encoder.conv" in float_rows and any("cond_encoder" in n for n in float_rows)
+    assert "encoder.conv" in float_rows and any(".film." in n for n in float_rows)
     assert report.n_samples == 6
     assert set(report.thresholds) == {n for n, _ in policy.spiking_unet.lif_nodes()}
 

@@ -230,6 +230,21 @@ def test_energy_command_on_a_trained_checkpoint(trained):
         assert (report_dir / name).stat().st_size > 5000
 
 
+def test_energy_report_is_reproducible_with_its_seed(trained):
+    """The diffusion noise sets the firing rates, so an unseeded report moved between runs of
+    the same command (0.1% on the README's checkpoint); --seed fixes the frames and the noise."""
+    from lerobot_sdp.energy import main as energy_main
+
+    tmp, data, out, _ = trained
+    args = [f"--policy.path={out / 'checkpoints' / '000004' / 'pretrained_model'}", "--dataset.repo_id=local/tiny_pusht",
+            f"--dataset.root={data}", "--n-batches=1", "--batch-size=4", "--seed=3"]
+    reports = []
+    for i in range(2):
+        energy_main([*args, f"--output-dir={tmp / f'energy_seed_{i}'}"])
+        reports.append(json.loads((tmp / f"energy_seed_{i}" / "energy.json").read_text()))
+    assert reports[0]["totals"] == reports[1]["totals"] and reports[0]["totals"]["per_denoising_step"]["sops"] > 0
+
+
 def _train_two_steps(data: Path, out: Path, *extra: str) -> str:
     """lerobot-train --policy.type=sdp for 2 steps on a dataset made by make_tiny_pusht_dataset."""
     return _run(

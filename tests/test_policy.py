@@ -262,6 +262,18 @@ def test_weights_that_do_not_fit_are_refused_naming_keys(tmp_path):
         SpikingDiffusionPolicy.from_pretrained(tmp_path)
 
 
+def test_checkpoint_of_the_one_plus_scale_block_is_refused(tmp_path):
+    """A checkpoint saved before commit fd020fd has the same tensor shapes, but its FiLM layers
+    (then `cond_encoder`) meant (1 + scale) * h + bias: it must not load and run as another network."""
+    _policy().save_pretrained(tmp_path)
+    weights = load_file(tmp_path / "model.safetensors")
+    old = {k.replace(".film.", ".cond_encoder."): v for k, v in weights.items()}
+    assert old.keys() != weights.keys()
+    save_file(old, tmp_path / "model.safetensors")
+    with pytest.raises(ValueError, match=r"model\.safetensors were saved by an SDP before commit fd020fd(.|\n)*Retrain"):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path)
+
+
 def test_weights_of_another_size_are_refused(tmp_path):
     _policy().save_pretrained(tmp_path)
     cfg = json.loads((tmp_path / "config.json").read_text())

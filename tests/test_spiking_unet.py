@@ -97,7 +97,7 @@ def test_film_is_chi_et_al_scale_times_h_plus_bias():
     spikes = (torch.rand(4, 3, 16, 12) < 0.3).float()
     seen = []
     block.lif1.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
-    linear = block.cond_encoder[-1]
+    linear = block.film[-1]
     bias = torch.linspace(-1.0, 1.0, 32)
     with torch.no_grad():
         linear.weight.zero_()
