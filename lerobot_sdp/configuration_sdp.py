@@ -10,6 +10,8 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from lerobot_sdp.neuron import SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
+READOUTS = ("spikes", "current")
+PARAMETRIZATIONS = ("direct", "v")
 
 
 @PreTrainedConfig.register_subclass("sdp")
@@ -59,6 +61,14 @@ class SpikingDiffusionConfig(DiffusionConfig):
             default (2 and 4, both a peak derivative of 1).
         threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
             group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
+        readout: what the temporal decoding block (Fig. 4(b)) reads: ``"spikes"`` of the
+            last conv's LIF layer, or ``"current"``, that conv's float output (its input is
+            still spikes; the last LIF layer is dropped, as a non-firing membrane readout).
+        parametrization: ``"direct"``: the U-Net's output is the prediction
+            (``prediction_type``); ``"v"`` (needs ``prediction_type="sample"``): the U-Net
+            predicts v (Salimans and Ho, 2022) and the clean action is
+            sqrt(alpha_bar_t) x_t - sqrt(1 - alpha_bar_t) v, so at low noise the precision of
+            x_t comes from the float input, not through the spike code.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -93,6 +103,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate_window: float = 0.5
     surrogate_alpha: float | None = None
     threshold_lr: float | None = None
+    readout: str = "spikes"
+    parametrization: str = "direct"
 
     def __post_init__(self):
         super().__post_init__()
@@ -125,6 +137,15 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`surrogate_alpha` must be > 0 or None, got {self.surrogate_alpha}.")
         if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
+        if self.readout not in READOUTS:
+            raise ValueError(f"`readout` must be one of {READOUTS}, got {self.readout!r}.")
+        if self.parametrization not in PARAMETRIZATIONS:
+            raise ValueError(f"`parametrization` must be one of {PARAMETRIZATIONS}, got {self.parametrization!r}.")
+        if self.parametrization == "v" and self.prediction_type != "sample":
+            raise ValueError(
+                f"`parametrization='v'` gives a clean-action prediction: it needs prediction_type='sample', "
+                f"got {self.prediction_type!r}."
+            )
         for dim in self.down_dims:
             if dim % self.n_groups != 0:
                 raise ValueError(
