@@ -11,7 +11,6 @@ from lerobot_sdp.neuron import SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
 READOUTS = ("spikes", "current")
-PARAMETRIZATIONS = ("direct", "v")
 
 
 @PreTrainedConfig.register_subclass("sdp")
@@ -64,11 +63,10 @@ class SpikingDiffusionConfig(DiffusionConfig):
         readout: what the temporal decoding block (Fig. 4(b)) reads: ``"spikes"`` of the
             last conv's LIF layer, or ``"current"``, that conv's float output (its input is
             still spikes; the last LIF layer is dropped, as a non-firing membrane readout).
-        parametrization: ``"direct"``: the U-Net's output is the prediction
-            (``prediction_type``); ``"v"`` (needs ``prediction_type="sample"``): the U-Net
-            predicts v (Salimans and Ho, 2022) and the clean action is
-            sqrt(alpha_bar_t) x_t - sqrt(1 - alpha_bar_t) v, so at low noise the precision of
-            x_t comes from the float input, not through the spike code.
+        input_skip: add ``g * x_t`` to the U-Net's output, the noisy action x_t (float) times a
+            gate g per action dimension, a linear map of the condition (diffusion step +
+            observation) started at 0, so that at low noise the output need not carry x_t
+            through the spike code.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -104,7 +102,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate_alpha: float | None = None
     threshold_lr: float | None = None
     readout: str = "spikes"
-    parametrization: str = "direct"
+    input_skip: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -139,13 +137,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
         if self.readout not in READOUTS:
             raise ValueError(f"`readout` must be one of {READOUTS}, got {self.readout!r}.")
-        if self.parametrization not in PARAMETRIZATIONS:
-            raise ValueError(f"`parametrization` must be one of {PARAMETRIZATIONS}, got {self.parametrization!r}.")
-        if self.parametrization == "v" and self.prediction_type != "sample":
-            raise ValueError(
-                f"`parametrization='v'` gives a clean-action prediction: it needs prediction_type='sample', "
-                f"got {self.prediction_type!r}."
-            )
         for dim in self.down_dims:
             if dim % self.n_groups != 0:
                 raise ValueError(

@@ -57,7 +57,6 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             # Module.compile compiles in place: unlike torch.compile(unet), it adds no
             # `_orig_mod.` prefix to the state dict, so checkpoints load across compile settings.
             unet.compile(mode=config.compile_mode)
-        unet.alphas_cumprod = self.diffusion.noise_scheduler.alphas_cumprod.clone()
         self.diffusion.unet = unet
 
     @property

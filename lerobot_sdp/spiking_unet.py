@@ -199,8 +199,10 @@ class SpikingConditionalUnet1d(nn.Module):
             nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config, fire=config.readout == "spikes"
         )
         self.decoder = TemporalDecodingBlock(dims[0], action_dim, config.snn_timesteps)
-        # alpha_bar_t of the noise scheduler, for parametrization="v"; set by the policy, not saved
-        self.register_buffer("alphas_cumprod", None, persistent=False)
+        self.input_skip = nn.Linear(cond_dim, action_dim) if config.input_skip else None
+        if self.input_skip is not None:
+            nn.init.zeros_(self.input_skip.weight)
+            nn.init.zeros_(self.input_skip.bias)
 
     def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
         """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim)."""
@@ -227,10 +229,8 @@ class SpikingConditionalUnet1d(nn.Module):
             spikes = torch.cat([spikes, skips.pop()], dim=2)
             spikes = upsample(block(resnet2, block(resnet, spikes)))
         out = self.decoder(self.final_conv(spikes)).transpose(1, 2)
-        if self.config.parametrization == "v":
-            alpha_bar = self.alphas_cumprod[torch.as_tensor(timestep, device=x.device).expand(x.shape[0])]
-            alpha_bar = alpha_bar.to(x.dtype).view(-1, 1, 1)
-            out = alpha_bar.sqrt() * x - (1 - alpha_bar).sqrt() * out
+        if self.input_skip is not None:
+            out = out + self.input_skip(cond).unsqueeze(1) * x
         return out
 
     def lif_nodes(self) -> list[tuple[str, LIFNode]]:
