@@ -10,7 +10,6 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from lerobot_sdp.neuron import SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
-READOUTS = ("spikes", "current")
 
 
 @PreTrainedConfig.register_subclass("sdp")
@@ -60,13 +59,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             default (2 and 4, both a peak derivative of 1).
         threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
             group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
-        readout: what the temporal decoding block (Fig. 4(b)) reads: ``"spikes"`` of the
-            last conv's LIF layer, or ``"current"``, that conv's float output (its input is
-            still spikes; the last LIF layer is dropped, as a non-firing membrane readout).
-        input_skip: add ``g * x_t`` to the U-Net's output, the noisy action x_t (float) times a
-            gate g per action dimension, a linear map of the condition (diffusion step +
-            observation) started at 0, so that at low noise the output need not carry x_t
-            through the spike code.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -101,8 +93,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate_window: float = 0.5
     surrogate_alpha: float | None = None
     threshold_lr: float | None = None
-    readout: str = "spikes"
-    input_skip: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -135,8 +125,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`surrogate_alpha` must be > 0 or None, got {self.surrogate_alpha}.")
         if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
-        if self.readout not in READOUTS:
-            raise ValueError(f"`readout` must be one of {READOUTS}, got {self.readout!r}.")
         for dim in self.down_dims:
             if dim % self.n_groups != 0:
                 raise ValueError(

@@ -279,13 +279,11 @@ def count_ann_twin(config, global_cond_dim: int) -> list[LayerCount]:
 
 
 def spike_input_layers(unet) -> set[str]:
-    """Every conv of the spiking U-Net takes spikes but the encoding conv and, with
-    ``readout="current"``, the decoding conv; every Linear takes floats."""
-    float_convs = {unet.encoder.conv} | ({unet.decoder.conv} if unet.config.readout == "current" else set())
+    """Every conv of the spiking U-Net but the encoding conv takes spikes; every Linear takes floats."""
     return {
         name
         for name, m in unet.named_modules()
-        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and m not in float_convs
+        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and m is not unet.encoder.conv
     }
 
 

@@ -44,16 +44,13 @@ def make_lif(channels: int, config) -> LIFNode:
 
 
 class ConvNormLIF(nn.Module):
-    """Spikes -> conv -> GroupNorm -> LIF -> spikes; the conv may down- or up-sample.
+    """Spikes -> conv -> GroupNorm -> LIF -> spikes; the conv may down- or up-sample."""
 
-    ``fire=False`` leaves out the LIF layer: the float current is the output.
-    """
-
-    def __init__(self, conv: nn.Module, out_channels: int, config, fire: bool = True):
+    def __init__(self, conv: nn.Module, out_channels: int, config):
         super().__init__()
         self.conv = conv
         self.norm = nn.GroupNorm(config.n_groups, out_channels)
-        self.lif = make_lif(out_channels, config) if fire else nn.Identity()
+        self.lif = make_lif(out_channels, config)
 
     def forward(self, spikes: Tensor) -> Tensor:
         t = spikes.shape[0]
@@ -131,8 +128,6 @@ class TemporalEncodingBlock(nn.Module):
 class TemporalDecodingBlock(nn.Module):
     """Spikes (T_S, B, C0, H) -> static noise estimate (B, A, H) (the paper's Fig. 4(b)).
 
-    With ``readout="current"`` the input is the last conv's float current instead of spikes.
-
     A 1x1 conv per timestep (shared weights, T_S folded into the batch), then a learnable
     weighted sum over T_S, initialised to the mean.
     """
@@ -195,14 +190,8 @@ class SpikingConditionalUnet1d(nn.Module):
             self.up_modules.append(nn.ModuleList([res_block(c_in * 2, c_out), res_block(c_out, c_out), upsample]))
 
         k = config.kernel_size
-        self.final_conv = ConvNormLIF(
-            nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config, fire=config.readout == "spikes"
-        )
+        self.final_conv = ConvNormLIF(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
         self.decoder = TemporalDecodingBlock(dims[0], action_dim, config.snn_timesteps)
-        self.input_skip = nn.Linear(cond_dim, action_dim) if config.input_skip else None
-        if self.input_skip is not None:
-            nn.init.zeros_(self.input_skip.weight)
-            nn.init.zeros_(self.input_skip.bias)
 
     def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
         """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim)."""
@@ -228,10 +217,7 @@ class SpikingConditionalUnet1d(nn.Module):
         for resnet, resnet2, upsample in self.up_modules:
             spikes = torch.cat([spikes, skips.pop()], dim=2)
             spikes = upsample(block(resnet2, block(resnet, spikes)))
-        out = self.decoder(self.final_conv(spikes)).transpose(1, 2)
-        if self.input_skip is not None:
-            out = out + self.input_skip(cond).unsqueeze(1) * x
-        return out
+        return self.decoder(self.final_conv(spikes)).transpose(1, 2)
 
     def lif_nodes(self) -> list[tuple[str, LIFNode]]:
         """Every LIF layer with its qualified name, in forward order."""

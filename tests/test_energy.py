@@ -138,16 +138,13 @@ def test_measured_firing_rates_lie_in_unit_interval_and_energy_follows_eq12_13()
     assert set(report.thresholds) == {n for n, _ in policy.spiking_unet.lif_nodes()}
 
 
-@pytest.mark.parametrize("readout", ["spikes", "current"])
-def test_energy_matches_counts_made_another_way(readout):
+def test_energy_matches_counts_made_another_way():
     """Eq. 12-13 from counts the report does not make: accumulates as a conv of the spikes with
-    all-ones weights, float MACs and the ANN's MACs from PyTorch's FlopCounterMode (2 FLOPs per MAC).
-    With the current readout the decoding conv reads floats: MACs, not accumulates."""
+    all-ones weights, float MACs and the ANN's MACs from PyTorch's FlopCounterMode (2 FLOPs per MAC)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    policy = _policy(readout=readout)
+    policy = _policy()
     unet = policy.spiking_unet
-    float_convs = [unet.encoder.conv] + ([unet.decoder.conv] if readout == "current" else [])
     sops, float_macs = [0.0], [0.0]
 
     def spike_conv_hook(layer, args, out):
@@ -164,9 +161,9 @@ def test_energy_matches_counts_made_another_way(readout):
 
     handles = []
     for name, m in unet.named_modules():
-        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and not any(m is c for c in float_convs):
+        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and m is not unet.encoder.conv:
             handles.append(m.register_forward_hook(spike_conv_hook))
-        elif isinstance(m, nn.Linear) or any(m is c for c in float_convs):
+        elif isinstance(m, nn.Linear) or m is unet.encoder.conv:
             handles.append(m.register_forward_hook(float_hook))
     report = measure_energy(policy, _obs_batches(), progress=False)
     for h in handles:

@@ -45,27 +45,25 @@ def test_output_shape_matches_ann_unet():
     assert unet(x, t, cond).shape == ann(x, t, cond).shape == x.shape
 
 
-@pytest.mark.parametrize("readout", ["spikes", "current"])
-def test_every_conv_sees_only_spikes_but_the_encoding_conv_and_a_current_readout(readout):
-    unet, config = _unet(readout=readout)
-    float_inputs = {"encoder.conv"} | ({"decoder.conv"} if readout == "current" else set())
-    binary = {}
+def test_every_conv_but_the_encoding_conv_sees_only_spikes():
+    unet, config = _unet()
+    seen, failures = [], []
 
     def check(name):
         def hook(module, args):
-            binary[name] = binary.get(name, True) and _is_binary(args[0])
+            seen.append(name)
+            if not _is_binary(args[0]):
+                failures.append(name)
 
         return hook
 
     for name, module in unet.named_modules():
-        if isinstance(module, (nn.Conv1d, nn.ConvTranspose1d)):
+        if isinstance(module, (nn.Conv1d, nn.ConvTranspose1d)) and name != "encoder.conv":
             module.register_forward_pre_hook(check(name))
     unet(*_inputs())
     n_convs = sum(isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) for m in unet.modules())
-    assert len(binary) == n_convs > 20
-    assert {name for name, is_binary in binary.items() if not is_binary} == float_inputs
-    # the current readout drops the last LIF layer; every other layer keeps its own
-    assert isinstance(unet.final_conv.lif, nn.Identity) == (readout == "current")
+    assert len(set(seen)) == n_convs - 1 > 20
+    assert failures == []
 
 
 def test_blocks_pass_binary_spikes_and_residual_sum_is_float_before_lif():
