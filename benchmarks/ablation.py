@@ -109,6 +109,12 @@ VARIANTS = dict(
         variant("atan", 1e-3, prediction_type="sample", surrogate_alpha=1.0),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=0.5),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=1.0),
+        # this release's block (conv2 GroupNorm at PyTorch's gain 1): the reset's gradient path
+        variant("atan", 1e-3, 1.0, prediction_type="sample"),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", detach_reset=True),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", lif_tau=1.0),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", lif_tau=1.0, detach_reset=True),
+        variant("atan", 3e-3, 1.0, prediction_type="sample"),
     ]
 )
 

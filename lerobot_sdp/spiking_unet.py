@@ -40,6 +40,7 @@ def make_lif(channels: int, config) -> LIFNode:
         threshold_init=config.threshold_init,
         threshold_offset=config.threshold_offset,
         surrogate=make_surrogate(config.surrogate, config.surrogate_window, config.surrogate_alpha),
+        detach_reset=config.detach_reset,
     )
 
 
