@@ -115,6 +115,7 @@ VARIANTS = dict(
         variant("atan", 1e-3, 1.0, prediction_type="sample", lif_tau=1.0),
         variant("atan", 1e-3, 1.0, prediction_type="sample", lif_tau=1.0, detach_reset=True),
         variant("atan", 3e-3, 1.0, prediction_type="sample"),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", norm_over_time=True),
     ]
 )
 
