@@ -109,13 +109,12 @@ VARIANTS = dict(
         variant("atan", 1e-3, prediction_type="sample", surrogate_alpha=1.0),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=0.5),
         variant("atan", 1e-3, prediction_type="sample", lif_tau=1.0),
-        # this release's block (conv2 GroupNorm at PyTorch's gain 1): the reset's gradient path
+        # this release's block (conv2 GroupNorm at PyTorch's gain 1). The detach_reset and
+        # norm_over_time rows of ablation_detach_reset.json / ablation_norm_over_time.json ran on
+        # commits d6ad32a / 5961367 (not kept).
         variant("atan", 1e-3, 1.0, prediction_type="sample"),
-        variant("atan", 1e-3, 1.0, prediction_type="sample", detach_reset=True),
         variant("atan", 1e-3, 1.0, prediction_type="sample", lif_tau=1.0),
-        variant("atan", 1e-3, 1.0, prediction_type="sample", lif_tau=1.0, detach_reset=True),
         variant("atan", 3e-3, 1.0, prediction_type="sample"),
-        variant("atan", 1e-3, 1.0, prediction_type="sample", norm_over_time=True),
     ]
 )
 

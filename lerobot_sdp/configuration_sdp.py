@@ -57,10 +57,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             (the paper's w is 0.5).
         surrogate_alpha: sharpness of ``"atan"`` / ``"sigmoid"``; None takes spikingjelly's
             default (2 and 4, both a peak derivative of 1).
-        detach_reset: in backward, treat the spike in the reset v = u (1 - s) as a constant
-            (spikingjelly's ``detach_reset``), so gradient reaches s only through the next layer.
-        norm_over_time: GroupNorm statistics over all T_S timesteps together (tdBN's idea)
-            instead of per timestep.
         threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
             group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
     """
@@ -96,8 +92,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate: str = "atan"
     surrogate_window: float = 0.5
     surrogate_alpha: float | None = None
-    detach_reset: bool = False
-    norm_over_time: bool = False
     threshold_lr: float | None = None
 
     def __post_init__(self):

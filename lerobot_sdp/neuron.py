@@ -8,10 +8,6 @@ The neuron follows the paper's Sec. III-C, one small named step each:
 
 with v[-1] = 0, so membrane state never outlives one forward call.
 
-With ``detach_reset`` the reset's spike is a constant in backward (spikingjelly's
-``detach_reset=True``): the gradient no longer flows from v[t] back into s[t] through the
-reset factor, a path the surrogate only approximates (the forward value jumps by u[t]).
-
 Gradients (Eq. 6-11):
 
 * the Heaviside step H is replaced in backward by a surrogate derivative dS/dx, x = u - theta:
@@ -170,9 +166,7 @@ def _channel_view(theta: Tensor, ndim: int) -> Tensor:
     return theta.view(1, 1, -1, *([1] * (ndim - 3)))
 
 
-def lif_multistep_reference(
-    x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate, detach_reset: bool = False
-) -> Tensor:
+def lif_multistep_reference(x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate) -> Tensor:
     """Plain multi-step LIF: x_seq (T, N, C, ...) float currents -> (T, N, C, ...) spikes."""
     theta = _channel_view(theta, x_seq.ndim)[0]
     v = torch.zeros_like(x_seq[0])
@@ -180,7 +174,7 @@ def lif_multistep_reference(
     for x in x_seq:
         u = tau * v + x  # charge
         s = surrogate.spike(u - theta)  # fire
-        v = u * (1 - (s.detach() if detach_reset else s))  # reset
+        v = u * (1 - s)  # reset
         spikes.append(s)
     return torch.stack(spikes)
 
@@ -210,20 +204,17 @@ class FusedLIFFunction(torch.autograd.Function):
     Backward, with v[t] = u[t] (1 - s[t]) and u[t+1] = tau v[t] + x[t+1]:
 
         dL/dv[t] = tau * dL/du[t+1]
-        dL/ds[t] = grad_out[t] - u[t] * dL/dv[t]          (through the reset, like autograd;
-                                                           grad_out[t] alone with detach_reset)
+        dL/ds[t] = grad_out[t] - u[t] * dL/dv[t]          (through the reset, like autograd)
         dL/du[t] = dL/ds[t] * S'[t] + (1 - s[t]) * dL/dv[t]
         dL/dx[t] = dL/du[t];  dL/dtheta_c = -sum_{t, n, l} dL/ds[t] * S'[t]
     """
 
     @staticmethod
-    def forward(
-        ctx, x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate, detach_reset: bool = False
-    ) -> Tensor:
+    def forward(ctx, x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate) -> Tensor:
         u_seq = torch.empty_like(x_seq)
         s_seq = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], tau, u_seq)
         ctx.save_for_backward(u_seq, s_seq, theta)
-        ctx.tau, ctx.surrogate, ctx.detach_reset = tau, surrogate, detach_reset
+        ctx.tau, ctx.surrogate = tau, surrogate
         return s_seq
 
     @staticmethod
@@ -239,17 +230,14 @@ class FusedLIFFunction(torch.autograd.Function):
                 grad_s[t] = grad_out[t]
                 torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
             else:  # grad_x[t + 1] is dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
-                if ctx.detach_reset:
-                    grad_s[t] = grad_out[t]
-                else:
-                    torch.addcmul(grad_out[t], u_seq[t], grad_x[t + 1], value=-tau, out=grad_s[t])
+                torch.addcmul(grad_out[t], u_seq[t], grad_x[t + 1], value=-tau, out=grad_s[t])
                 torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
                 grad_x[t].addcmul_(not_fired[t], grad_x[t + 1], value=tau)
         grad_theta = None
         if ctx.needs_input_grad[1]:
             reduce_dims = [d for d in range(u_seq.ndim) if d != 2]
             grad_theta = -grad_s.mul_(surrogate).sum(dim=reduce_dims)  # grad_s is not needed after this
-        return grad_x, grad_theta, None, None, None
+        return grad_x, grad_theta, None, None
 
 
 class LIFNode(nn.Module):
@@ -265,7 +253,6 @@ class LIFNode(nn.Module):
         threshold_offset: added to the fixed threshold (Table II's +/-0.001 ... 0.003).
         surrogate: the surrogate derivative of H (a :class:`Surrogate`, or a name in
             :data:`SURROGATES` with its default width).
-        detach_reset: treat the reset's spike as a constant in backward (see the module docstring).
         fused: use :class:`FusedLIFFunction` (default) rather than the plain reference loop.
     """
 
@@ -277,7 +264,6 @@ class LIFNode(nn.Module):
         threshold_init: float = 0.5,
         threshold_offset: float = 0.0,
         surrogate: Surrogate | str = "atan",
-        detach_reset: bool = False,
         fused: bool = True,
     ):
         super().__init__()
@@ -287,7 +273,6 @@ class LIFNode(nn.Module):
         self.tau = float(tau)
         self.threshold_mode = threshold_mode
         self.surrogate = make_surrogate(surrogate) if isinstance(surrogate, str) else surrogate
-        self.detach_reset = bool(detach_reset)
         self.fused = fused
         self.firing_rate: Tensor | None = None  # mean spike rate of the last training forward
         if threshold_mode == "lcmt":
@@ -315,9 +300,9 @@ class LIFNode(nn.Module):
         x_seq = x_seq.float()
         theta = self.threshold.float()
         if not self.fused:
-            spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate, self.detach_reset)
+            spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate)
         elif torch.is_grad_enabled() and (x_seq.requires_grad or theta.requires_grad):
-            spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate, self.detach_reset)
+            spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate)
         else:  # inference: no graph, no stored potentials
             spikes = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], self.tau)
         if self.training:  # for the training log; inference skips the extra reduction
@@ -325,5 +310,4 @@ class LIFNode(nn.Module):
         return spikes.to(out_dtype)
 
     def extra_repr(self) -> str:
-        detach = ", detach_reset=True" if self.detach_reset else ""
-        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, surrogate={self.surrogate}{detach}"
+        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, surrogate={self.surrogate}"

@@ -154,10 +154,9 @@ def test_dl_dm_matches_eq11(surrogate):
         assert lif.m.grad.abs().sum() > 0  # the test data exercises the window
 
 
-@pytest.mark.parametrize("detach_reset", [False, True], ids=["reset_grad", "detach_reset"])
 @pytest.mark.parametrize("surrogate", [make_surrogate(name) for name in SURROGATES], ids=list(SURROGATES))
 @pytest.mark.parametrize("tau", [0.25, 0.9, 1.0])
-def test_fused_gradients_identical_to_reference(tau, surrogate, detach_reset):
+def test_fused_gradients_identical_to_reference(tau, surrogate):
     torch.manual_seed(1)
     T, N, C, L = 4, 2, 6, 8
     x = torch.randn(T, N, C, L, dtype=torch.float64) * 0.6 + 0.3
@@ -165,8 +164,8 @@ def test_fused_gradients_identical_to_reference(tau, surrogate, detach_reset):
     g = torch.randn(T, N, C, L, dtype=torch.float64)
     grads = []
     for fn in (
-        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate, detach_reset),
-        lambda x, th: lif_multistep_reference(x, th, tau, surrogate, detach_reset),
+        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate),
+        lambda x, th: lif_multistep_reference(x, th, tau, surrogate),
     ):
         xi = x.clone().requires_grad_()
         mi = m.clone().requires_grad_()
@@ -178,27 +177,6 @@ def test_fused_gradients_identical_to_reference(tau, surrogate, detach_reset):
     assert torch.allclose(gx_f, gx_r, atol=1e-12)
     assert torch.allclose(gm_f, gm_r, atol=1e-12)
     assert gx_f.abs().sum() > 0 and gm_f.abs().sum() > 0
-
-
-def test_detach_reset_drops_only_the_reset_path_of_the_gradient():
-    """Same spikes. The last timestep has no reset after it, so its input gradient is the same
-    either way; earlier ones lose the reset term and differ. At T_S = 1 nothing changes."""
-    torch.manual_seed(3)
-    x = torch.randn(4, 2, 3, 8, dtype=torch.float64) * 0.6 + 0.3
-    g = torch.randn_like(x)
-
-    def spikes_and_grad(detach, x, g):
-        lif = LIFNode(3, tau=0.9, detach_reset=detach).double()
-        xi = x.clone().requires_grad_()
-        s = lif(xi)
-        (s * g).sum().backward()
-        return s.detach(), xi.grad
-
-    (s_a, gx_a), (s_d, gx_d) = spikes_and_grad(False, x, g), spikes_and_grad(True, x, g)
-    assert torch.equal(s_a, s_d)
-    assert torch.equal(gx_a[-1], gx_d[-1])
-    assert not torch.allclose(gx_a[:-1], gx_d[:-1])
-    assert torch.equal(spikes_and_grad(False, x[:1], g[:1])[1], spikes_and_grad(True, x[:1], g[:1])[1])
 
 
 def test_fused_gradcheck_against_reference_on_float32_default_path():
