@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 import torch
+from diffusers.training_utils import EMAModel
 from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
@@ -173,6 +174,9 @@ def run_variant(name: str):
     scheduler = config.get_scheduler_preset().build(optimizer, args.steps)
     data_gen = torch.Generator().manual_seed(args.seed)
     n_train = len(train["action"])
+    # Chi et al.'s EMA (their EMAModel's warmup: decay 1 - (1 + step)^-power, at most 0.9999)
+    ema = (EMAModel(policy.parameters(), decay=0.9999, use_ema_warmup=True, power=args.ema_power)
+           if args.ema_power else None)
     curve, start = [], time.perf_counter()
     policy.train()
     for step in range(1, args.steps + 1):
@@ -185,6 +189,8 @@ def run_variant(name: str):
         nn.utils.clip_grad_norm_(policy.parameters(), optimizer_config.grad_clip_norm)
         optimizer.step()
         scheduler.step()
+        if ema is not None:
+            ema.step(policy.parameters())
         if step % 50 == 0 or step == args.steps:
             curve.append({"step": step, "loss": loss.item()})
     train_s = time.perf_counter() - start
@@ -196,7 +202,20 @@ def run_variant(name: str):
     }
     if kind == "sdp":
         result.update(policy.spiking_diagnostics())
+    result.update(score(policy, config, held_out, args))
+    if ema is not None:  # the averaged weights, scored the same way
+        ema.copy_to(policy.parameters())
+        result.update({f"ema_{k}": v for k, v in score(policy, config, held_out, args).items()})
+    print(f"{name:<26} held-out loss {result['held_out_loss']:.4f}  action MSE {result['action_mse']:.4f}  "
+          f"train {train_s:.0f} s  zero-grad tensors {len(zero_grad_tensors)}"
+          + (f"  EMA: {result['ema_held_out_loss']:.4f} / {result['ema_action_mse']:.4f}" if ema else ""), flush=True)
+    return result
+
+
+def score(policy, config, held_out: dict, args) -> dict:
+    """Held-out loss on every held-out frame and generated-action MSE on ``--eval-samples`` of them."""
     policy.eval()
+    result = {}
     with torch.no_grad():
         torch.manual_seed(args.seed + 1)
         n, total = len(held_out["action"]), 0.0
@@ -214,8 +233,6 @@ def run_variant(name: str):
         lo, hi = config.n_obs_steps - 1, config.n_obs_steps - 1 + config.n_action_steps
         valid = ~batch["action_is_pad"][:, lo:hi]
         result["action_mse"] = ((pred - batch["action"][:, lo:hi]) ** 2).mean(-1)[valid].mean().item()
-    print(f"{name:<26} held-out loss {result['held_out_loss']:.4f}  action MSE {result['action_mse']:.4f}  "
-          f"train {train_s:.0f} s  zero-grad tensors {len(zero_grad_tensors)}", flush=True)
     return result
 
 
@@ -259,6 +276,8 @@ def main():
     parser.add_argument("--embed", type=int, default=128)
     parser.add_argument("--eval-samples", type=int, default=256)
     parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--ema-power", type=float, default=0.0,
+                        help="also score an EMA of the weights with this warmup power (Chi et al.: 0.75); 0: none")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), help="names from VARIANTS")
     parser.add_argument("--output", type=Path, default=Path("benchmarks/results"))
