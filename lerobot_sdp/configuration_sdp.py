@@ -59,10 +59,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
             default (2 and 4, both a peak derivative of 1).
         threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
             group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
-        use_ema: keep an exponential moving average of the weights, with the schedule of Chi et
-            al.'s ``EMAModel`` (decay min(1 - (1 + step)^-0.75, 0.9999)), updated after every
-            optimizer step (``lerobot-train`` calls ``update``); inference runs on the average.
-            Chi et al. evaluate their EMA model; LeRobot's Diffusion has none.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -97,7 +93,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate_window: float = 0.5
     surrogate_alpha: float | None = None
     threshold_lr: float | None = None
-    use_ema: bool = True
 
     def __post_init__(self):
         super().__post_init__()

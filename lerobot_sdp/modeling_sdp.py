@@ -8,24 +8,16 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
   per-layer spread of the LIF thresholds), which ``lerobot-train`` logs next to the loss;
 * ``get_optim_params`` puts the LCMT parameters in their own optimizer group
   (``threshold_lr``, no weight decay);
-* ``use_ema``: ``update``, which ``lerobot-train`` calls after every optimizer step, moves an
-  average of the weights (``diffusion_ema``, saved with the policy) towards the trained ones,
-  and in eval mode ``predict_action_chunk`` and ``forward`` run on that average;
 * observations that are missing, of the wrong shape or dtype, or hold NaN or inf, and
   non-finite generated actions, raise naming the key instead of reaching a robot;
-* ``from_pretrained`` loads the trained weights alone from a checkpoint with an EMA when
-  ``use_ema=False``, and refuses checkpoints that are not ``"sdp"``, unreadable (truncated)
+* ``from_pretrained`` refuses checkpoints that are not ``"sdp"``, unreadable (truncated)
   weight files, weights that do not fit the configured architecture, naming the file
   and the missing, unexpected or mis-shaped keys (LeRobot's own loader is ``strict=False``
   and would run half-loaded), and weights saved with the residual block before commit
   ``fd020fd``, which fit its shapes but meant another FiLM.
 """
 
-import copy
-from contextlib import contextmanager
-
 import torch
-from diffusers.training_utils import EMAModel
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.utils.device_utils import resolve_safetensors_device
 from safetensors import SafetensorError
@@ -34,10 +26,6 @@ from torch import Tensor
 
 from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
-
-# Chi et al.'s EMAModel settings (diffusion_policy's configs: power 0.75, max_value 0.9999)
-EMA_POWER = 0.75
-EMA_MAX_DECAY = 0.9999
 
 
 class SpikingDiffusionPolicy(DiffusionPolicy):
@@ -64,51 +52,16 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         # observation features, as LeRobot computed them) and put the spiking U-Net in its place.
         ann_unet = getattr(self.diffusion.unet, "_orig_mod", self.diffusion.unet)
         cond_dim = ann_unet.down_modules[0][0].cond_encoder[-1].in_features
-        self.diffusion.unet = SpikingConditionalUnet1d(config, global_cond_dim=cond_dim - config.diffusion_step_embed_dim)
-        self.diffusion_ema = None
-        if config.use_ema:
-            # the average is a module, so it saves, loads and changes device with the policy
-            self.diffusion_ema = copy.deepcopy(self.diffusion).requires_grad_(False)
-            self.register_buffer("ema_step", torch.zeros((), dtype=torch.long))
-            # diffusers' EMAModel for its decay schedule only; the average is diffusion_ema
-            self._ema_schedule = EMAModel([], decay=EMA_MAX_DECAY, use_ema_warmup=True, power=EMA_POWER)
+        unet = SpikingConditionalUnet1d(config, global_cond_dim=cond_dim - config.diffusion_step_embed_dim)
         if config.compile_model:
             # Module.compile compiles in place: unlike torch.compile(unet), it adds no
             # `_orig_mod.` prefix to the state dict, so checkpoints load across compile settings.
-            # After the deepcopy: a copy of a compiled module would call the original's forward.
-            for model in (self.diffusion, self.diffusion_ema):
-                if model is not None:
-                    model.unet.compile(mode=config.compile_mode)
+            unet.compile(mode=config.compile_mode)
+        self.diffusion.unet = unet
 
     @property
     def spiking_unet(self) -> SpikingConditionalUnet1d:
-        """The U-Net that runs now: in eval mode with ``use_ema``, the averaged one."""
-        return self._running_model().unet
-
-    def _running_model(self):
-        return self.diffusion if self.training or self.diffusion_ema is None else self.diffusion_ema
-
-    @torch.no_grad()
-    def update(self) -> None:
-        """Move the EMA weights towards the trained ones; ``lerobot-train`` calls this after each
-        optimizer step. The first call copies them (decay 0), as in Chi et al."""
-        if self.diffusion_ema is None:
-            return
-        self.ema_step += 1
-        decay = self._ema_schedule.get_decay(int(self.ema_step))
-        average = list(self.diffusion_ema.parameters())
-        torch._foreach_lerp_(average, list(self.diffusion.parameters()), 1.0 - decay)
-
-    @contextmanager
-    def _averaged_weights_in_eval(self):
-        """In eval mode, run on the averaged weights: DiffusionPolicy computes the loss and
-        generates with ``self.diffusion``, so the average stands in for it during the call."""
-        trained = self.diffusion
-        self.diffusion = self._running_model()
-        try:
-            yield
-        finally:
-            self.diffusion = trained
+        return self.diffusion.unet
 
     def get_optim_params(self) -> list[dict]:
         """Two parameter groups: the network's weights, and the LCMT threshold parameters m.
@@ -117,7 +70,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         better in ``benchmarks/ablation.py``) and no weight decay, which would pull every
         theta towards 0 whatever the loss says.
         """
-        thresholds = [lif.m for _, lif in self.diffusion.unet.lif_nodes() if lif.threshold_mode == "lcmt"]
+        thresholds = [lif.m for _, lif in self.spiking_unet.lif_nodes() if lif.threshold_mode == "lcmt"]
         ids = {id(p) for p in thresholds}
         weights = [p for p in self.diffusion.parameters() if id(p) not in ids]
         groups = [{"params": weights}]
@@ -137,8 +90,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         if self.diffusion.unet.decoder.conv.weight.device.type == "cpu":
             torch.set_flush_denormal(True)
         self._check_observation(batch, finite=False)
-        with self._averaged_weights_in_eval():
-            loss, _ = super().forward(batch)
+        loss, _ = super().forward(batch)
         return loss, self.spiking_diagnostics()
 
     @torch.no_grad()
@@ -167,8 +119,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         self._check_observation(batch)
-        with self._averaged_weights_in_eval():
-            actions = super().predict_action_chunk(batch, noise=noise)
+        actions = super().predict_action_chunk(batch, noise=noise)
         if not torch.isfinite(actions).all():
             raise FloatingPointError(
                 "SDP generated a non-finite action chunk (NaN or inf); refusing to return it. "
@@ -224,14 +175,6 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 "this release's `film` layers compute scale * h + bias, so the weights would run as "
                 "another network. Retrain the policy with this release."
             )
-        ema_keys = [k for k in missing if k.startswith("diffusion_ema.") or k == "ema_step"]
-        if ema_keys and len(ema_keys) == len(missing) and not unexpected:
-            raise ValueError(
-                f"weights in {model_file} have no EMA of the weights (saved with use_ema=false, or before "
-                "use_ema existed); load them with use_ema=False (`--policy.use_ema=false`)."
-            )
-        if not model.config.use_ema:  # the trained weights of a checkpoint that also holds their average
-            unexpected = [k for k in unexpected if not (k.startswith("diffusion_ema.") or k == "ema_step")]
         if missing or unexpected:
             raise ValueError(
                 f"weights in {model_file} do not fit the configured SDP architecture.\n"

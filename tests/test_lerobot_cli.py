@@ -63,19 +63,14 @@ def make_tiny_pusht_dataset(root: Path, n_episodes: int = 2, length: int = 40, i
     return root
 
 
-def _trained(model_file: Path) -> dict[str, torch.Tensor]:
-    """The trained weights of a checkpoint, without their EMA."""
-    return {k: v for k, v in load_file(model_file).items() if k.startswith("diffusion.")}
-
-
 def _thresholds(model_file: Path) -> torch.Tensor:
-    weights = _trained(model_file)
+    weights = load_file(model_file)
     m = torch.cat([v for k, v in sorted(weights.items()) if k.endswith(".m")])
     return m / torch.sqrt(1 + m**2)
 
 
 def _flat_weights(model_file: Path) -> torch.Tensor:
-    weights = _trained(model_file)
+    weights = load_file(model_file)
     return torch.cat([weights[k].flatten().float() for k in sorted(weights)])
 
 
@@ -120,13 +115,6 @@ def test_lerobot_train_writes_an_sdp_checkpoint(trained):
     # the spiking diagnostics reach lerobot-train's log line
     assert "firing_rate:" in log and "threshold_mean:" in log
     assert not torch.allclose(_thresholds(model_dir / "model.safetensors"), torch.tensor(0.5))
-    # lerobot-train called the policy's update after each of the 4 steps: an average, not a copy
-    weights = load_file(model_dir / "model.safetensors")
-    assert int(weights["ema_step"]) == 4
-    average = {k.removeprefix("diffusion_ema."): v for k, v in weights.items() if k.startswith("diffusion_ema.")}
-    trained = _trained(model_dir / "model.safetensors")
-    assert average.keys() == {k.removeprefix("diffusion.") for k in trained}
-    assert not torch.equal(average["unet.decoder.conv.weight"], trained["diffusion.unet.decoder.conv.weight"])
 
 
 def test_resume_keeps_optimizer_state_and_thresholds(trained):
@@ -142,7 +130,6 @@ def test_resume_keeps_optimizer_state_and_thresholds(trained):
     assert json.loads((step6 / "training_state" / "training_step.json").read_text())["step"] == 6
     adam = load_file(step6 / "training_state" / "optimizer_state.safetensors")
     assert {float(v) for k, v in adam.items() if k.endswith("/step")} == {6.0}  # 4 restored + 2 new
-    assert int(load_file(step6 / "pretrained_model" / "model.safetensors")["ema_step"]) == 6  # the EMA goes on too
     # The weights go on from step 4 along the same path: steps 5-6 point the way steps 3-4 did
     # (Adam's restored momentum; measured cosine 0.96, as for an uninterrupted run). Re-initialised
     # weights with the same seed would retrace steps 1-2 from the start (cosine -1 to steps 3-4);

@@ -372,8 +372,7 @@ def test_compiled_unet_matches_eager_on_cpu():
     eager = _policy()
     compiled = _policy()
     compiled.load_state_dict(eager.state_dict())
-    for model in (compiled.diffusion, compiled.diffusion_ema):  # trains / generates, as compile_model does
-        model.unet.compile(backend="aot_eager")
+    compiled.spiking_unet.compile(backend="aot_eager")
     counters.clear()
     batch = pusht_batch()
     results = []
@@ -449,76 +448,3 @@ def test_training_on_cpu_flushes_denormals():
         assert (denormal * 1.0).item() == 0.0
     finally:
         torch.set_flush_denormal(False)
-
-
-def _perturb(module, scale=0.05, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in module.parameters():
-            p.add_(torch.randn(p.shape, generator=g) * scale)
-
-
-def test_ema_update_follows_chi_et_al_schedule():
-    policy = _policy()
-    policy.update()  # the first update copies the trained weights (decay 0)
-    for a, w in zip(policy.diffusion_ema.parameters(), policy.diffusion.parameters(), strict=True):
-        assert torch.equal(a, w)
-    before = [p.clone() for p in policy.diffusion_ema.parameters()]
-    _perturb(policy.diffusion)
-    policy.update()
-    decay = 1 - 2 ** -0.75  # Chi et al.'s 1 - (1 + step)^-0.75, step counted from 0
-    for old, a, w in zip(before, policy.diffusion_ema.parameters(), policy.diffusion.parameters(), strict=True):
-        torch.testing.assert_close(a, decay * old + (1 - decay) * w)
-    assert int(policy.ema_step) == 2
-    assert not any(p.requires_grad for p in policy.diffusion_ema.parameters())
-    trained = {id(p) for group in policy.get_optim_params() for p in group["params"]}
-    assert trained == {id(p) for p in policy.diffusion.parameters()}  # the optimizer never sees the average
-
-
-def test_eval_mode_generates_and_scores_with_the_average():
-    policy = _policy()
-    policy.update()
-    _perturb(policy.diffusion)  # now the trained weights and their average differ
-    on_average, on_trained = _policy(use_ema=False), _policy(use_ema=False)
-    on_average.diffusion.load_state_dict(policy.diffusion_ema.state_dict())
-    on_trained.diffusion.load_state_dict(policy.diffusion.state_dict())
-    for p in (policy, on_average, on_trained):
-        p.eval()
-    chunk = _chunk(policy)
-    assert torch.equal(chunk, _chunk(on_average)) and not torch.equal(chunk, _chunk(on_trained))
-    assert policy.spiking_unet is policy.diffusion_ema.unet
-    batch = pusht_batch()
-    torch.manual_seed(0)
-    loss = policy.forward(batch)[0]
-    torch.manual_seed(0)
-    assert torch.equal(loss, on_average.forward(batch)[0])
-    policy.train()  # training runs on the trained weights, and the swap left them in place
-    assert policy.spiking_unet is policy.diffusion.unet
-    torch.manual_seed(0)
-    assert torch.equal(policy.forward(batch)[0], on_trained.train().forward(batch)[0])
-
-
-def test_ema_saves_and_loads_and_use_ema_false_loads_the_trained_weights(tmp_path):
-    policy = _policy()
-    policy.update()
-    _perturb(policy.diffusion)
-    policy.update()
-    policy.eval()
-    expected = _chunk(policy)
-    policy.save_pretrained(tmp_path)
-    loaded = SpikingDiffusionPolicy.from_pretrained(tmp_path)
-    assert torch.equal(_chunk(loaded), expected) and int(loaded.ema_step) == 2
-    trained_only = SpikingDiffusionPolicy.from_pretrained(tmp_path, config=small_config(use_ema=False))
-    trained_only.eval()
-    policy.diffusion_ema = None  # the same policy without its average
-    assert torch.equal(_chunk(trained_only), _chunk(policy))
-
-
-def test_checkpoint_without_ema_asks_for_use_ema_false(tmp_path):
-    _policy(use_ema=False).save_pretrained(tmp_path)
-    cfg = json.loads((tmp_path / "config.json").read_text())
-    cfg.pop("use_ema")  # as saved before use_ema existed
-    (tmp_path / "config.json").write_text(json.dumps(cfg))
-    with pytest.raises(ValueError, match=r"no EMA of the weights(.|\n)*--policy.use_ema=false"):
-        SpikingDiffusionPolicy.from_pretrained(tmp_path)
-    assert SpikingDiffusionPolicy.from_pretrained(tmp_path, config=small_config(use_ema=False)).diffusion_ema is None
