@@ -14,7 +14,9 @@ episodes 196-205:
   the recorded actions, normalized action space, the ``n_action_steps`` executed actions, so
   it compares epsilon and sample prediction and SNN and ANN on one scale;
 * the threshold spread, firing rate and the number of parameter tensors whose gradient was
-  exactly zero on the last step (frozen blocks).
+  exactly zero on the last step (frozen blocks);
+* with ``--ema-power``, both scores again for an exponential moving average of the weights
+  (``ema_*`` keys), tracked beside the trained ones.
 
 The optimizer and LR schedule are the config's own presets (Adam, cosine), with the warmup
 scaled to the budget (``--warmup``). Writes ``ablation.json`` and ``ablation.png`` to
