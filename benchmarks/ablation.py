@@ -118,6 +118,11 @@ VARIANTS = dict(
         variant("atan", 1e-3, 1.0, prediction_type="sample"),
         variant("atan", 1e-3, 1.0, prediction_type="sample", lif_tau=1.0),
         variant("atan", 3e-3, 1.0, prediction_type="sample"),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=0.5),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=1.0),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=2.0),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=0.5, norm_over_time=True),
+        variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=2.0, norm_over_time=True),
     ]
 )
 

@@ -59,6 +59,13 @@ class SpikingDiffusionConfig(DiffusionConfig):
             default (2 and 4, both a peak derivative of 1).
         threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
             group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
+        threshold_stagger: spread s of fixed per-timestep threshold offsets, evenly spaced over
+            [-s/2, s/2] across the T_S steps (``lerobot_sdp.neuron.stagger_offsets``). Every
+            layer gets the same current at every SNN step, so with one threshold (s = 0, the
+            paper) a channel carries one bit T_S times over; staggered, a thermometer code.
+        norm_over_time: every GroupNorm of the U-Net takes its statistics over all T_S steps
+            together (tdBN's idea, Zheng et al. 2021) instead of per step, so the extra spikes
+            of a lower-threshold step are not normalized away. Not in the paper.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -93,6 +100,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate_window: float = 0.5
     surrogate_alpha: float | None = None
     threshold_lr: float | None = None
+    threshold_stagger: float = 0.0
+    norm_over_time: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -123,6 +132,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`surrogate_window` must be > 0, got {self.surrogate_window}.")
         if self.surrogate_alpha is not None and not self.surrogate_alpha > 0.0:
             raise ValueError(f"`surrogate_alpha` must be > 0 or None, got {self.surrogate_alpha}.")
+        if not self.threshold_stagger >= 0.0:
+            raise ValueError(f"`threshold_stagger` must be >= 0, got {self.threshold_stagger}.")
         if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
         for dim in self.down_dims:

@@ -6,7 +6,9 @@ The neuron follows the paper's Sec. III-C, one small named step each:
     fire    s[t] = H(u[t] - theta_c)                           (Eq. 5)
     reset   v[t] = u[t] * (1 - s[t])      (hard reset to 0, the (1 - s[t-1]) factor of Eq. 4)
 
-with v[-1] = 0, so membrane state never outlives one forward call.
+with v[-1] = 0, so membrane state never outlives one forward call. With ``threshold_stagger``
+the current is x[t] - d_t, fixed offsets that stagger the threshold over the T_S steps
+(:func:`stagger_offsets`; not in the paper).
 
 Gradients (Eq. 6-11):
 
@@ -240,6 +242,20 @@ class FusedLIFFunction(torch.autograd.Function):
         return grad_x, grad_theta, None, None
 
 
+def stagger_offsets(timesteps: int, stagger: float, device=None) -> Tensor:
+    """Per-timestep offsets d_t, evenly spaced over [-stagger / 2, stagger / 2] (zeros for T_S = 1).
+
+    Subtracted from the input current at step t, d_t raises the threshold that a fresh membrane
+    (t = 0, or just reset) meets to theta_c + d_t. Every SDP layer sees the same current at all
+    T_S steps (the encoding block repeats its static input, the FiLM condition is shared), so
+    with one threshold a channel either fires at every step or at none: T_S copies of one bit.
+    Staggered thresholds turn the T_S steps into a thermometer code of that current instead.
+    """
+    if timesteps == 1:
+        return torch.zeros(1, device=device)
+    return stagger * (torch.arange(timesteps, device=device, dtype=torch.float32) / (timesteps - 1) - 0.5)
+
+
 class LIFNode(nn.Module):
     """Multi-step LIF neuron over (T_S, N, C, L) input currents, giving binary spikes.
 
@@ -254,6 +270,8 @@ class LIFNode(nn.Module):
         surrogate: the surrogate derivative of H (a :class:`Surrogate`, or a name in
             :data:`SURROGATES` with its default width).
         fused: use :class:`FusedLIFFunction` (default) rather than the plain reference loop.
+        threshold_stagger: spread of the per-timestep offsets of :func:`stagger_offsets`
+            (0: the paper's neuron, one threshold at every step).
     """
 
     def __init__(
@@ -265,6 +283,7 @@ class LIFNode(nn.Module):
         threshold_offset: float = 0.0,
         surrogate: Surrogate | str = "atan",
         fused: bool = True,
+        threshold_stagger: float = 0.0,
     ):
         super().__init__()
         if threshold_mode not in ("lcmt", "fixed"):
@@ -274,6 +293,9 @@ class LIFNode(nn.Module):
         self.threshold_mode = threshold_mode
         self.surrogate = make_surrogate(surrogate) if isinstance(surrogate, str) else surrogate
         self.fused = fused
+        if threshold_stagger < 0:
+            raise ValueError(f"threshold_stagger must be >= 0, got {threshold_stagger}")
+        self.threshold_stagger = float(threshold_stagger)
         self.firing_rate: Tensor | None = None  # mean spike rate of the last training forward
         if threshold_mode == "lcmt":
             self.m = nn.Parameter(torch.full((channels,), m_from_threshold(threshold_init)))
@@ -299,6 +321,9 @@ class LIFNode(nn.Module):
         out_dtype = x_seq.dtype
         x_seq = x_seq.float()
         theta = self.threshold.float()
+        if self.threshold_stagger:
+            offsets = stagger_offsets(x_seq.shape[0], self.threshold_stagger, x_seq.device)
+            x_seq = x_seq - offsets.view(-1, *([1] * (x_seq.ndim - 1)))
         if not self.fused:
             spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate)
         elif torch.is_grad_enabled() and (x_seq.requires_grad or theta.requires_grad):
@@ -310,4 +335,5 @@ class LIFNode(nn.Module):
         return spikes.to(out_dtype)
 
     def extra_repr(self) -> str:
-        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, surrogate={self.surrogate}"
+        stagger = f", threshold_stagger={self.threshold_stagger}" if self.threshold_stagger else ""
+        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, surrogate={self.surrogate}{stagger}"

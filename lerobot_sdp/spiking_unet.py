@@ -6,9 +6,10 @@
         ──► TemporalDecodingBlock ──► noise estimate (B, H, A)
 
 Every tensor passed between blocks, skip connections included, is binary {0, 1} of shape
-(T_S, B, C, L). Inside a block, T_S is folded into the batch for the convs, GroupNorms and
-FiLM; only the LIF membrane update walks over T_S. The diffusion-step + observation
-condition is float: it is embedded once per call and broadcast over T_S.
+(T_S, B, C, L). Inside a block, T_S is folded into the batch for the convs and FiLM, and for
+the GroupNorms unless ``norm_over_time``; only the LIF membrane update walks over T_S. The
+diffusion-step + observation condition is float: it is embedded once per call and broadcast
+over T_S.
 
 Residuals follow the paper's Fig. 3(c): the sum is taken on float conv outputs before the
 LIF node, never on two spike tensors (Fig. 3(b), which would give ternary values).
@@ -40,7 +41,31 @@ def make_lif(channels: int, config) -> LIFNode:
         threshold_init=config.threshold_init,
         threshold_offset=config.threshold_offset,
         surrogate=make_surrogate(config.surrogate, config.surrogate_window, config.surrogate_alpha),
+        threshold_stagger=config.threshold_stagger,
     )
+
+
+class SpikeGroupNorm(nn.GroupNorm):
+    """GroupNorm of a (T_S, B, C, L) current, statistics per sample and group.
+
+    ``over_time=False`` normalizes every SNN timestep on its own (T_S folded into the batch);
+    ``over_time=True`` takes the statistics over all T_S timesteps together, as tdBN does for
+    batch norm (Zheng et al., 2021), so a timestep at which the layer below fired more keeps
+    the larger current instead of being rescaled to the others' level.
+    """
+
+    def __init__(self, num_groups: int, num_channels: int, over_time: bool):
+        super().__init__(num_groups, num_channels)
+        self.over_time = over_time
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.ndim == 3 and not self.over_time:  # T_S already folded into the batch
+            return super().forward(x)
+        t, b, c, l = x.shape
+        if not self.over_time:
+            return unfold_time(super().forward(fold_time(x)), t)
+        y = super().forward(x.permute(1, 2, 0, 3).reshape(b, c, t * l))
+        return y.view(b, c, t, l).permute(2, 0, 1, 3)
 
 
 class ConvNormLIF(nn.Module):
@@ -49,12 +74,12 @@ class ConvNormLIF(nn.Module):
     def __init__(self, conv: nn.Module, out_channels: int, config):
         super().__init__()
         self.conv = conv
-        self.norm = nn.GroupNorm(config.n_groups, out_channels)
+        self.norm = SpikeGroupNorm(config.n_groups, out_channels, config.norm_over_time)
         self.lif = make_lif(out_channels, config)
 
     def forward(self, spikes: Tensor) -> Tensor:
         t = spikes.shape[0]
-        return self.lif(unfold_time(self.norm(self.conv(fold_time(spikes))), t))
+        return self.lif(self.norm(unfold_time(self.conv(fold_time(spikes)), t)))
 
 
 class SpikingConditionalResidualBlock1d(nn.Module):
@@ -74,16 +99,19 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         self.out_channels = out_channels
         self.use_film_scale_modulation = config.use_film_scale_modulation
         self.conv1 = nn.Conv1d(in_channels, out_channels, k, padding=k // 2)
-        self.norm1 = nn.GroupNorm(config.n_groups, out_channels)
+        self.norm1 = SpikeGroupNorm(config.n_groups, out_channels, config.norm_over_time)
         cond_channels = out_channels * 2 if self.use_film_scale_modulation else out_channels
         # Not LeRobot's name (cond_encoder): checkpoints of the (1 + scale) block fit these shapes
         # but compute another function; under a new name they fail to load instead of running.
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cond_channels))
         self.lif1 = make_lif(out_channels, config)
         self.conv2 = nn.Conv1d(out_channels, out_channels, k, padding=k // 2)
-        self.norm2 = nn.GroupNorm(config.n_groups, out_channels)
+        self.norm2 = SpikeGroupNorm(config.n_groups, out_channels, config.norm_over_time)
         self.residual_conv = (
-            nn.Sequential(nn.Conv1d(in_channels, out_channels, 1), nn.GroupNorm(config.n_groups, out_channels))
+            nn.Sequential(
+                nn.Conv1d(in_channels, out_channels, 1),
+                SpikeGroupNorm(config.n_groups, out_channels, config.norm_over_time),
+            )
             if in_channels != out_channels
             else nn.Identity()
         )
@@ -93,7 +121,7 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         """spikes (T, B, C_in, L), cond (B, cond_dim) -> spikes (T, B, C_out, L)."""
         t = spikes.shape[0]
         x = fold_time(spikes)
-        h = unfold_time(self.norm1(self.conv1(x)), t)
+        h = self.norm1(unfold_time(self.conv1(x), t))
         film = self.film(cond).unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
         if self.use_film_scale_modulation:
             scale, bias = film.chunk(2, dim=1)
@@ -101,8 +129,11 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         else:
             h = h + film
         h = self.lif1(h)
-        h = self.norm2(self.conv2(fold_time(h))) + self.residual_conv(x)
-        return self.lif_out(unfold_time(h, t))
+        h = self.norm2(unfold_time(self.conv2(fold_time(h)), t))
+        if isinstance(self.residual_conv, nn.Identity):
+            return self.lif_out(h + spikes)
+        conv, norm = self.residual_conv
+        return self.lif_out(h + norm(unfold_time(conv(x), t)))
 
 
 class TemporalEncodingBlock(nn.Module):

@@ -18,6 +18,7 @@ from lerobot_sdp.neuron import (
     lif_multistep_reference,
     m_from_threshold,
     make_surrogate,
+    stagger_offsets,
     threshold_from_m,
 )
 
@@ -210,9 +211,55 @@ def test_channel_wise_thresholds_act_per_channel():
     assert lif(x).flatten().tolist() == [1, 0]
 
 
+def test_without_stagger_a_static_current_fires_the_same_at_every_step():
+    # the symptom threshold_stagger addresses: T_S copies of one bit
+    lif = LIFNode(1, tau=0.0, threshold_init=0.5)
+    xs = torch.linspace(-1, 2, 301)
+    counts = lif(xs.view(1, 1, 1, -1).expand(4, 1, 1, -1)).sum(0).flatten()
+    assert set(counts.tolist()) == {0.0, 4.0}
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_staggered_thresholds_give_a_thermometer_code(fused):
+    # tau 0 (no carry): step t fires iff x >= theta + d_t, d = [-0.5, -1/6, 1/6, 0.5] for stagger 1,
+    # so the spike count over T_S = 4 grades a static x into 5 levels
+    lif = LIFNode(1, tau=0.0, threshold_init=0.5, threshold_stagger=1.0, fused=fused)
+    assert torch.allclose(stagger_offsets(4, 1.0), torch.tensor([-0.5, -1 / 6, 1 / 6, 0.5]))
+    xs = torch.tensor([-0.1, 0.1, 0.4, 0.7, 1.1])  # thresholds 0, 1/3, 2/3, 1
+    spikes = lif(xs.view(1, 1, 1, -1).expand(4, 1, 1, -1).contiguous()).squeeze(1).squeeze(1)
+    assert spikes.sum(0).tolist() == [0, 1, 2, 3, 4]
+    assert spikes[:, 2].tolist() == [1, 1, 0, 0]  # the low thresholds come first
+    # with the paper's leak the offsets are in the current, so a step that did not fire
+    # carries tau * (x - d_t) into the next
+    lif = LIFNode(1, tau=0.25, threshold_init=0.5, threshold_stagger=1.0, fused=fused).double()
+    d = stagger_offsets(4, 1.0).double()
+    u0 = 0.2 - d[0]  # 0.7 >= 0.5: fires, reset
+    u1 = 0.2 - d[1]  # 0.367 < 0.5
+    u2 = 0.25 * u1 + 0.2 - d[2]  # 0.125 < 0.5
+    assert u0 >= 0.5 > u1 and u2 < 0.5
+    assert lif(_seq([0.2] * 4)).flatten().tolist() == [1, 0, 0, 0]
+    assert stagger_offsets(1, 1.0).tolist() == [0.0]  # one step: nothing to stagger
+
+
+def test_staggered_fused_gradients_identical_to_reference():
+    torch.manual_seed(4)
+    x = torch.randn(4, 2, 3, 5, dtype=torch.float64) * 0.6 + 0.3
+    grads = []
+    for fused in (True, False):
+        lif = LIFNode(3, threshold_stagger=0.5, fused=fused).double()
+        xi = x.clone().requires_grad_()
+        lif(xi).mul(torch.arange(5.0, dtype=torch.float64)).sum().backward()
+        grads.append((xi.grad, lif.m.grad))
+    assert torch.allclose(grads[0][0], grads[1][0], atol=1e-12)
+    assert torch.allclose(grads[0][1], grads[1][1], atol=1e-12)
+    assert grads[0][1].abs().sum() > 0
+
+
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="threshold_mode"):
         LIFNode(2, threshold_mode="adaptive")
+    with pytest.raises(ValueError, match="threshold_stagger"):
+        LIFNode(2, threshold_stagger=-0.1)
     with pytest.raises(ValueError, match="channels"):
         LIFNode(2)(torch.zeros(4, 1, 3, 5))
 

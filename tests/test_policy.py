@@ -63,6 +63,7 @@ def test_defaults_are_the_pusht_lowdim_recipe():
         ("surrogate_window", 0.0, "surrogate_window"),
         ("surrogate_alpha", -1.0, "surrogate_alpha"),
         ("threshold_lr", -1e-3, "threshold_lr"),
+        ("threshold_stagger", -0.5, "threshold_stagger"),
         ("down_dims", (30, 64, 128), "n_groups"),
         ("n_action_steps", 16, "n_action_steps"),
     ],

@@ -10,6 +10,7 @@ from lerobot_sdp.neuron import SURROGATES
 from lerobot_sdp.spiking_unet import (
     ConvNormLIF,
     SpikingConditionalResidualBlock1d,
+    SpikeGroupNorm,
     SpikingConditionalUnet1d,
     TemporalDecodingBlock,
 )
@@ -106,7 +107,7 @@ def test_film_is_chi_et_al_scale_times_h_plus_bias():
         assert torch.allclose(seen[-1], bias.view(1, 1, 32, 1).expand_as(seen[-1]))
         linear.bias.copy_(torch.cat([torch.ones(32), torch.zeros(32)]))
         block(spikes, torch.randn(3, 8))
-        h = block.norm1(block.conv1(spikes.flatten(0, 1))).view(4, 3, 32, 12)
+        h = block.norm1(block.conv1(spikes.flatten(0, 1)).view(4, 3, 32, 12))
         assert torch.allclose(seen[-1], h, atol=1e-6)
 
 
@@ -179,6 +180,40 @@ def test_no_block_is_frozen(surrogate, mode, init, offset):
         small_config(surrogate=surrogate, threshold_mode=mode, threshold_init=init, threshold_offset=offset)
     )
     assert _frozen_tensors(policy) == []
+
+
+def test_no_block_is_frozen_with_staggered_thresholds_and_norm_over_time():
+    torch.manual_seed(0)
+    policy = SpikingDiffusionPolicy(small_config(threshold_stagger=0.5, norm_over_time=True))
+    assert _frozen_tensors(policy) == []
+
+
+def test_norm_over_time_keeps_what_differs_between_timesteps():
+    torch.manual_seed(0)
+    per_step, over_time = SpikeGroupNorm(2, 4, over_time=False), SpikeGroupNorm(2, 4, over_time=True)
+    z = torch.randn(1, 3, 4, 3)
+    x = torch.cat([z, -z], dim=-1)  # zero mean per channel
+    x = torch.cat([x, 3 * x])  # timestep 1: three times the current of timestep 0
+    y = per_step(x)
+    assert torch.allclose(y[0], y[1], atol=1e-5)  # per step: the difference is normalized away
+    assert torch.allclose(y[0], nn.GroupNorm(2, 4)(x[0]), atol=1e-6)
+    y = over_time(x)
+    assert torch.allclose(3 * y[0], y[1], atol=1e-5)  # over time: the ratio survives
+    # statistics of the two timesteps together: GroupNorm of the timesteps laid side by side
+    side_by_side = nn.GroupNorm(2, 4)(torch.cat([x[0], x[1]], dim=-1))
+    assert torch.allclose(y, torch.stack([side_by_side[..., :6], side_by_side[..., 6:]]), atol=1e-5)
+
+
+def test_a_spiking_unet_uses_its_timesteps_only_with_staggered_thresholds():
+    x, t, cond = _inputs()
+    for stagger, expect_equal in ((0.0, True), (0.5, False)):
+        unet, _ = _unet(lif_tau=0.0, threshold_stagger=stagger)
+        steps = []
+        unet.final_conv.lif.register_forward_hook(lambda m, a, out: steps.append(out))
+        with torch.no_grad():
+            unet(x, t, cond)
+        # tau 0: with one threshold every layer gets the same current at every step
+        assert all(torch.equal(steps[0][0], s) for s in steps[0]) == expect_equal
 
 
 def test_gradients_reach_every_parameter_including_thresholds():
