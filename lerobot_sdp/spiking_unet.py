@@ -51,7 +51,8 @@ class SpikeGroupNorm(nn.GroupNorm):
     ``over_time=False`` normalizes every SNN timestep on its own (T_S folded into the batch);
     ``over_time=True`` takes the statistics over all T_S timesteps together, as tdBN does for
     batch norm (Zheng et al., 2021), so a timestep at which the layer below fired more keeps
-    the larger current instead of being rescaled to the others' level.
+    the larger current instead of being rescaled to the others' level. A time-folded
+    (T_S * B, C, L) input is normalized per step, as by ``nn.GroupNorm``.
     """
 
     def __init__(self, num_groups: int, num_channels: int, over_time: bool):
@@ -59,7 +60,9 @@ class SpikeGroupNorm(nn.GroupNorm):
         self.over_time = over_time
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.ndim == 3 and not self.over_time:  # T_S already folded into the batch
+        if x.ndim == 3:  # T_S already folded into the batch
+            if self.over_time:
+                raise ValueError(f"GroupNorm over time needs a (T_S, B, C, L) current, got shape {tuple(x.shape)}")
             return super().forward(x)
         t, b, c, l = x.shape
         if not self.over_time:

@@ -202,6 +202,9 @@ def test_norm_over_time_keeps_what_differs_between_timesteps():
     # statistics of the two timesteps together: GroupNorm of the timesteps laid side by side
     side_by_side = nn.GroupNorm(2, 4)(torch.cat([x[0], x[1]], dim=-1))
     assert torch.allclose(y, torch.stack([side_by_side[..., :6], side_by_side[..., 6:]]), atol=1e-5)
+    assert torch.equal(per_step(x.flatten(0, 1)), per_step(x).flatten(0, 1))
+    with pytest.raises(ValueError, match=r"\(T_S, B, C, L\)"):
+        over_time(x.flatten(0, 1))
 
 
 def test_a_spiking_unet_uses_its_timesteps_only_with_staggered_thresholds():
