@@ -125,8 +125,6 @@ VARIANTS = dict(
         variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=2.0, norm_over_time=True),
         variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=0.5, norm_over_time=True, lif_tau=0.0),
         variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=0.5, norm_over_time=True, lif_tau=1.0),
-        variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=0.5, norm_over_time=True, stagger_mode="dither"),
-        variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=0.5, norm_over_time=True, stagger_mode="learned"),
     ]
 )
 

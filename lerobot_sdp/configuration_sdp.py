@@ -102,7 +102,6 @@ class SpikingDiffusionConfig(DiffusionConfig):
     threshold_lr: float | None = None
     threshold_stagger: float = 0.0
     norm_over_time: bool = False
-    stagger_mode: str = "shared"
 
     def __post_init__(self):
         super().__post_init__()

@@ -284,8 +284,6 @@ class LIFNode(nn.Module):
         surrogate: Surrogate | str = "atan",
         fused: bool = True,
         threshold_stagger: float = 0.0,
-        stagger_mode: str = "shared",
-        timesteps: int | None = None,
     ):
         super().__init__()
         if threshold_mode not in ("lcmt", "fixed"):
@@ -298,14 +296,6 @@ class LIFNode(nn.Module):
         if threshold_stagger < 0:
             raise ValueError(f"threshold_stagger must be >= 0, got {threshold_stagger}")
         self.threshold_stagger = float(threshold_stagger)
-        if stagger_mode not in ("shared", "dither", "learned"):
-            raise ValueError(f"stagger_mode must be 'shared', 'dither' or 'learned', got {stagger_mode!r}")
-        self.stagger_mode = stagger_mode
-        if stagger_mode == "learned":
-            if timesteps is None:
-                raise ValueError("stagger_mode='learned' needs timesteps")
-            init = stagger_offsets(timesteps, self.threshold_stagger)[:, None].repeat(1, channels)
-            self.stagger = nn.Parameter(init)
         self.firing_rate: Tensor | None = None  # mean spike rate of the last training forward
         if threshold_mode == "lcmt":
             self.m = nn.Parameter(torch.full((channels,), m_from_threshold(threshold_init)))
@@ -331,16 +321,9 @@ class LIFNode(nn.Module):
         out_dtype = x_seq.dtype
         x_seq = x_seq.float()
         theta = self.threshold.float()
-        if self.stagger_mode == "learned":
-            x_seq = x_seq - self.stagger.float().view(x_seq.shape[0], 1, self.channels, *([1] * (x_seq.ndim - 3)))
-        elif self.threshold_stagger:
+        if self.threshold_stagger:
             offsets = stagger_offsets(x_seq.shape[0], self.threshold_stagger, x_seq.device)
-            if self.stagger_mode == "dither" and x_seq.shape[0] > 1:
-                step = self.threshold_stagger / (x_seq.shape[0] - 1)
-                phase = step * ((torch.arange(self.channels, device=x_seq.device) + 0.5) / self.channels - 0.5)
-                x_seq = x_seq - (offsets[:, None] + phase[None]).view(x_seq.shape[0], 1, self.channels, *([1] * (x_seq.ndim - 3)))
-            else:
-                x_seq = x_seq - offsets.view(-1, *([1] * (x_seq.ndim - 1)))
+            x_seq = x_seq - offsets.view(-1, *([1] * (x_seq.ndim - 1)))
         if not self.fused:
             spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate)
         elif torch.is_grad_enabled() and (x_seq.requires_grad or theta.requires_grad):

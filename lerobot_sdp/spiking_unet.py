@@ -42,8 +42,6 @@ def make_lif(channels: int, config) -> LIFNode:
         threshold_offset=config.threshold_offset,
         surrogate=make_surrogate(config.surrogate, config.surrogate_window, config.surrogate_alpha),
         threshold_stagger=config.threshold_stagger,
-        stagger_mode=config.stagger_mode,
-        timesteps=config.snn_timesteps,
     )
 
 
