@@ -102,6 +102,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
     threshold_lr: float | None = None
     threshold_stagger: float = 0.0
     norm_over_time: bool = False
+    condition_skip: bool = False
 
     def __post_init__(self):
         super().__post_init__()

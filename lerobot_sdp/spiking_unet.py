@@ -163,18 +163,29 @@ class TemporalDecodingBlock(nn.Module):
     """Spikes (T_S, B, C0, H) -> static noise estimate (B, A, H) (the paper's Fig. 4(b)).
 
     A 1x1 conv per timestep (shared weights, T_S folded into the batch), then a learnable
-    weighted sum over T_S, initialised to the mean.
+    weighted sum over T_S, initialised to the mean. With ``cond_dim`` (``condition_skip``) a
+    linear map of the float condition, one value per action dimension and horizon step,
+    started at zero, is added: the actions nearest in time are close to a linear function of
+    the observed state, which spikes carry to the output only coarsely.
     """
 
-    def __init__(self, in_channels: int, action_dim: int, snn_timesteps: int):
+    def __init__(self, in_channels: int, action_dim: int, snn_timesteps: int, cond_dim: int = 0, horizon: int = 0):
         super().__init__()
         self.conv = nn.Conv1d(in_channels, action_dim, 1)
         self.timestep_weights = nn.Parameter(torch.full((snn_timesteps,), 1.0 / snn_timesteps))
+        self.condition_skip = None
+        if cond_dim:
+            self.condition_skip = nn.Linear(cond_dim, action_dim * horizon)
+            nn.init.zeros_(self.condition_skip.weight)
+            nn.init.zeros_(self.condition_skip.bias)
 
-    def forward(self, spikes: Tensor) -> Tensor:
+    def forward(self, spikes: Tensor, cond: Tensor | None = None) -> Tensor:
         t = spikes.shape[0]
         per_step = unfold_time(self.conv(fold_time(spikes)), t)
-        return torch.einsum("t,tbal->bal", self.timestep_weights, per_step)
+        out = torch.einsum("t,tbal->bal", self.timestep_weights, per_step)
+        if self.condition_skip is None:
+            return out
+        return out + self.condition_skip(cond).view(out.shape[0], out.shape[1], -1)
 
 
 class SpikingConditionalUnet1d(nn.Module):
@@ -225,7 +236,8 @@ class SpikingConditionalUnet1d(nn.Module):
 
         k = config.kernel_size
         self.final_conv = ConvNormLIF(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
-        self.decoder = TemporalDecodingBlock(dims[0], action_dim, config.snn_timesteps)
+        self.decoder = TemporalDecodingBlock(dims[0], action_dim, config.snn_timesteps,
+                                             cond_dim if config.condition_skip else 0, config.horizon)
 
     def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
         """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim)."""
@@ -251,7 +263,7 @@ class SpikingConditionalUnet1d(nn.Module):
         for resnet, resnet2, upsample in self.up_modules:
             spikes = torch.cat([spikes, skips.pop()], dim=2)
             spikes = upsample(block(resnet2, block(resnet, spikes)))
-        return self.decoder(self.final_conv(spikes)).transpose(1, 2)
+        return self.decoder(self.final_conv(spikes), cond).transpose(1, 2)
 
     def lif_nodes(self) -> list[tuple[str, LIFNode]]:
         """Every LIF layer with its qualified name, in forward order."""
