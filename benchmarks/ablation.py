@@ -125,7 +125,6 @@ VARIANTS = dict(
         variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=2.0, norm_over_time=True),
         variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=0.5, norm_over_time=True, lif_tau=0.0),
         variant("atan", 1e-3, 1.0, prediction_type="sample", threshold_stagger=0.5, norm_over_time=True, lif_tau=1.0),
-        variant("atan", 1e-3, 1.0, prediction_type="sample", condition_skip=True),
     ]
 )
 
@@ -242,13 +241,7 @@ def score(policy, config, held_out: dict, args) -> dict:
         pred = policy.predict_action_chunk(obs)
         lo, hi = config.n_obs_steps - 1, config.n_obs_steps - 1 + config.n_action_steps
         valid = ~batch["action_is_pad"][:, lo:hi]
-        err = ((pred - batch["action"][:, lo:hi]) ** 2).mean(-1)
-        result["action_mse"] = err[valid].mean().item()
-        result["first_action_mse"] = err[:, 0][valid[:, 0]].mean().item()
-        # jerk: squared second difference along the executed chunk, generated / recorded
-        full = valid.all(1)
-        d2 = lambda a: ((a[full, 2:] - 2 * a[full, 1:-1] + a[full, :-2]) ** 2).sum(-1).mean().item()
-        result["jerk_ratio"] = d2(pred) / d2(batch["action"][:, lo:hi])
+        result["action_mse"] = ((pred - batch["action"][:, lo:hi]) ** 2).mean(-1)[valid].mean().item()
     return result
 
 

@@ -31,7 +31,12 @@ def parse_episodes(text: str) -> list[int]:
 
 
 @torch.no_grad()
-def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int], samples: int, seed: int) -> float:
+def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int], samples: int, seed: int,
+                   details: bool = False) -> float | dict:
+    """Validation action MSE of one checkpoint; with ``details`` a dict that also holds the MSE of
+    each executed step (``mse_by_step``: the first is the action executed first) and
+    ``jerk_ratio``, the mean squared second difference along the executed chunk, generated over
+    recorded (chunks with no padding)."""
     config = PreTrainedConfig.from_pretrained(model_dir)
     policy = get_policy_class(config.type).from_pretrained(model_dir, config=config)
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(model_dir))
@@ -42,6 +47,8 @@ def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int]
     loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, index.tolist()), batch_size=64)
     start, stop = config.n_obs_steps - 1, config.n_obs_steps - 1 + config.n_action_steps
     total, count = 0.0, 0
+    by_step, by_step_count = torch.zeros(config.n_action_steps), torch.zeros(config.n_action_steps)
+    jerk_generated, jerk_recorded = 0.0, 0.0
     torch.manual_seed(seed)
     for batch in loader:
         batch = preprocessor(batch)
@@ -50,9 +57,24 @@ def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int]
         pred = policy.predict_action_chunk(obs)
         target = batch["action"][:, start:stop]
         valid = ~batch["action_is_pad"][:, start:stop]
-        total += ((pred - target) ** 2).mean(-1)[valid].sum().item()
+        err = ((pred - target) ** 2).mean(-1)
+        total += err[valid].sum().item()
         count += valid.sum().item()
-    return total / count
+        by_step += (err * valid).sum(0)
+        by_step_count += valid.sum(0)
+        full = valid.all(1)
+        jerk_generated += second_difference_energy(pred[full])
+        jerk_recorded += second_difference_energy(target[full])
+    if not details:
+        return total / count
+    return {"mse": total / count, "mse_by_step": (by_step / by_step_count).tolist(),
+            "jerk_ratio": jerk_generated / jerk_recorded}
+
+
+def second_difference_energy(chunks: torch.Tensor) -> float:
+    """Sum over chunks of the mean squared second difference along the horizon (dim 1)."""
+    d2 = chunks[:, 2:] - 2 * chunks[:, 1:-1] + chunks[:, :-2]
+    return (d2 ** 2).sum(-1).mean(-1).sum().item()
 
 
 def main():
@@ -64,6 +86,9 @@ def main():
     parser.add_argument("--samples", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("outputs/validation_mse"))
+    parser.add_argument("--steps", type=int, nargs="*", help="score only these checkpoint steps (default: all)")
+    parser.add_argument("--details", action="store_true",
+                        help="also the MSE of each executed step and the jerk ratio (generated / recorded)")
     parser.add_argument("--keep", nargs="*", default=[],
                         help="run names whose curves to keep from --output's validation_mse.json instead of recomputing")
     args = parser.parse_args()
@@ -79,11 +104,15 @@ def main():
     for run in args.runs:
         curve = []
         for ckpt in sorted((run / "checkpoints").iterdir()):
-            if not ckpt.name.isdigit():
+            if not ckpt.name.isdigit() or (args.steps and int(ckpt.name) not in args.steps):
                 continue
-            mse = checkpoint_mse(ckpt / "pretrained_model", args.repo_id, args.root, episodes, args.samples, args.seed)
-            curve.append({"step": int(ckpt.name), "mse": mse})
-            print(f"{run.name} step {int(ckpt.name)}: validation action MSE {mse:.4f}", flush=True)
+            scores = checkpoint_mse(ckpt / "pretrained_model", args.repo_id, args.root, episodes, args.samples,
+                                    args.seed, details=args.details)
+            scores = scores if args.details else {"mse": scores}
+            curve.append({"step": int(ckpt.name), **scores})
+            extra = (f", first action {scores['mse_by_step'][0]:.4f}, jerk {scores['jerk_ratio']:.1f}x the recorded"
+                     if args.details else "")
+            print(f"{run.name} step {int(ckpt.name)}: validation action MSE {scores['mse']:.4f}{extra}", flush=True)
         results[run.name] = curve
     args.output.mkdir(parents=True, exist_ok=True)
     (args.output / "validation_mse.json").write_text(

@@ -66,6 +66,13 @@ class SpikingDiffusionConfig(DiffusionConfig):
         norm_over_time: every GroupNorm of the U-Net takes its statistics over all T_S steps
             together (tdBN's idea, Zheng et al. 2021) instead of per step, so the extra spikes
             of a lower-threshold step are not normalized away. Not in the paper.
+        condition_skip: add a linear map of the float condition (diffusion-step embedding and
+            observation features, the FiLM input), one value per horizon step and action
+            dimension and started at zero, to the decoding block's output. Near-term actions
+            are close to a linear function of the observed state, which the spike code carries
+            to the output only coarsely. Float MACs per denoiser call: condition size x horizon x
+            action size (5248 at the Results' Push-T size, where the ANN twin's U-Net takes
+            1.9e7). Not in the paper.
     """
 
     # Chi et al.'s Push-T low-dim recipe.

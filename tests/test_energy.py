@@ -239,3 +239,12 @@ def test_image_encoder_share_is_resnet18s_macs():
     assert chunk["observation_encoder_uJ"] == pytest.approx(e_enc)
     assert chunk["energy_snn_uJ"] == pytest.approx(2 * report.totals()["per_denoising_step"]["energy_snn_uJ"] + e_enc)
     assert chunk["reduction_pct"] < report.totals()["per_denoising_step"]["reduction_pct"]
+
+
+def test_the_condition_skip_is_counted_as_float_macs():
+    policy = _policy(condition_skip=True)
+    report = measure_energy(policy, _obs_batches(), progress=False)
+    rows = {r.name: r for r in report.snn_layers}
+    skip = policy.spiking_unet.decoder.condition_skip
+    assert rows["decoder.condition_skip"].kind == "float"
+    assert rows["decoder.condition_skip"].macs == skip.in_features * skip.out_features == (32 + 36) * 16 * 2

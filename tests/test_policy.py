@@ -449,3 +449,21 @@ def test_training_on_cpu_flushes_denormals():
         assert (denormal * 1.0).item() == 0.0
     finally:
         torch.set_flush_denormal(False)
+
+
+def test_a_condition_skip_checkpoint_round_trips_and_its_skip_is_not_dropped(tmp_path):
+    policy = _policy(condition_skip=True)
+    with torch.no_grad():  # away from its zero init, so that a skip lost on loading changes the actions
+        skip = policy.spiking_unet.decoder.condition_skip
+        skip.weight.copy_(torch.randn_like(skip.weight) * 0.1)
+        skip.bias.fill_(0.2)
+    policy.eval()
+    expected = _chunk(policy)
+    policy.save_pretrained(tmp_path)
+    assert json.loads((tmp_path / "config.json").read_text())["condition_skip"] is True
+    loaded = SpikingDiffusionPolicy.from_pretrained(tmp_path)
+    assert torch.equal(_chunk(loaded), expected)
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    config.condition_skip = False  # the weights hold a skip that this architecture has no place for
+    with pytest.raises(ValueError, match="unexpected keys.*condition_skip"):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path, config=config)

@@ -260,3 +260,31 @@ def test_gradient_checkpointing_gives_the_same_gradients_with_less_saved():
     unet.eval()
     with torch.no_grad():
         torch.testing.assert_close(unet(x, t, cond), out.detach())
+
+
+def test_condition_skip_starts_at_zero_then_adds_a_linear_map_of_the_condition_per_step_and_action():
+    unet, config = _unet(condition_skip=True)
+    x, t, cond = _inputs()
+    skip = unet.decoder.condition_skip
+    before = unet(x, t, cond)
+    unet.decoder.condition_skip = None  # the same weights without the skip
+    assert torch.equal(unet(x, t, cond), before)  # zero-initialised: the plain SDP at the start
+    unet.decoder.condition_skip = skip
+    full_cond = torch.cat([unet.diffusion_step_encoder(t), cond], dim=-1)
+    horizon, action_dim = x.shape[1], x.shape[2]
+    # one row of the map is one (action dimension, horizon step): only that output moves, by that row's value
+    a, h = 1, 5
+    with torch.no_grad():
+        skip.weight[a * horizon + h] = torch.linspace(-1, 1, skip.in_features)
+        skip.bias[a * horizon + h] = 0.25
+    moved = unet(x, t, cond) - before
+    expected = torch.zeros_like(moved)
+    expected[:, h, a] = full_cond @ skip.weight[a * horizon + h].detach() + 0.25
+    torch.testing.assert_close(moved, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_no_block_is_frozen_with_the_condition_skip():
+    torch.manual_seed(0)
+    policy = SpikingDiffusionPolicy(small_config(condition_skip=True))
+    assert _frozen_tensors(policy) == []
+    assert policy.spiking_unet.decoder.condition_skip.weight.grad.abs().sum() > 0
