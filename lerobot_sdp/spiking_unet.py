@@ -3,7 +3,8 @@
     noisy action (B, H, A) ──► TemporalEncodingBlock ──► spikes (T_S, B, C0, H)
         ──► [ResBlock, ResBlock, Downsample] per level ──► mid ResBlocks
         ──► [cat skip, ResBlock, ResBlock, Upsample] per level ──► ConvNormLIF
-        ──► TemporalDecodingBlock ──► noise estimate (B, H, A)
+        ──► TemporalDecodingBlock (+ a linear map of the condition, with condition_skip)
+        ──► noise estimate (B, H, A)
 
 Every tensor passed between blocks, skip connections included, is binary {0, 1} of shape
 (T_S, B, C, L). Inside a block, T_S is folded into the batch for the convs and FiLM, and for
@@ -194,8 +195,8 @@ class SpikingConditionalUnet1d(nn.Module):
     Args:
         config: a :class:`~lerobot_sdp.configuration_sdp.SpikingDiffusionConfig` (uses
             ``down_dims``, ``kernel_size``, ``n_groups``, ``diffusion_step_embed_dim``,
-            ``use_film_scale_modulation``, ``snn_timesteps``, ``gradient_checkpointing`` and the
-            LIF fields).
+            ``use_film_scale_modulation``, ``snn_timesteps``, ``gradient_checkpointing``,
+            ``condition_skip`` with ``horizon``, and the LIF fields).
         global_cond_dim: size of the flattened observation feature.
     """
 

@@ -263,7 +263,7 @@ def test_gradient_checkpointing_gives_the_same_gradients_with_less_saved():
 
 
 def test_condition_skip_starts_at_zero_then_adds_a_linear_map_of_the_condition_per_step_and_action():
-    unet, config = _unet(condition_skip=True)
+    unet, _ = _unet(condition_skip=True)
     x, t, cond = _inputs()
     skip = unet.decoder.condition_skip
     before = unet(x, t, cond)
@@ -271,7 +271,7 @@ def test_condition_skip_starts_at_zero_then_adds_a_linear_map_of_the_condition_p
     assert torch.equal(unet(x, t, cond), before)  # zero-initialised: the plain SDP at the start
     unet.decoder.condition_skip = skip
     full_cond = torch.cat([unet.diffusion_step_encoder(t), cond], dim=-1)
-    horizon, action_dim = x.shape[1], x.shape[2]
+    horizon = x.shape[1]
     # one row of the map is one (action dimension, horizon step): only that output moves, by that row's value
     a, h = 1, 5
     with torch.no_grad():
