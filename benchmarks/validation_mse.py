@@ -31,12 +31,10 @@ def parse_episodes(text: str) -> list[int]:
 
 
 @torch.no_grad()
-def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int], samples: int, seed: int,
-                   details: bool = False) -> float | dict:
-    """Validation action MSE of one checkpoint; with ``details`` a dict that also holds the MSE of
-    each executed step (``mse_by_step``: the first is the action executed first) and
-    ``jerk_ratio``, the mean squared second difference along the executed chunk, generated over
-    recorded (chunks with no padding)."""
+def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int], samples: int, seed: int) -> dict:
+    """Validation action MSE of one checkpoint (``mse``), the MSE of each executed step
+    (``mse_by_step``: the first is the action executed first) and ``jerk_ratio``, the mean squared
+    second difference along the executed chunk, generated over recorded (chunks with no padding)."""
     config = PreTrainedConfig.from_pretrained(model_dir)
     policy = get_policy_class(config.type).from_pretrained(model_dir, config=config)
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(model_dir))
@@ -65,8 +63,6 @@ def checkpoint_mse(model_dir: Path, repo_id: str, root: str, episodes: list[int]
         full = valid.all(1)
         jerk_generated += second_difference_energy(pred[full])
         jerk_recorded += second_difference_energy(target[full])
-    if not details:
-        return total / count
     return {"mse": total / count, "mse_by_step": (by_step / by_step_count).tolist(),
             "jerk_ratio": jerk_generated / jerk_recorded}
 
@@ -106,9 +102,8 @@ def main():
         for ckpt in sorted((run / "checkpoints").iterdir()):
             if not ckpt.name.isdigit() or (args.steps and int(ckpt.name) not in args.steps):
                 continue
-            scores = checkpoint_mse(ckpt / "pretrained_model", args.repo_id, args.root, episodes, args.samples,
-                                    args.seed, details=args.details)
-            scores = scores if args.details else {"mse": scores}
+            scores = checkpoint_mse(ckpt / "pretrained_model", args.repo_id, args.root, episodes, args.samples, args.seed)
+            scores = scores if args.details else {"mse": scores["mse"]}
             curve.append({"step": int(ckpt.name), **scores})
             extra = (f", first action {scores['mse_by_step'][0]:.4f}, jerk {scores['jerk_ratio']:.1f}x the recorded"
                      if args.details else "")
