@@ -47,6 +47,7 @@ from torch import nn
 from tqdm import tqdm
 
 from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
+from lerobot_sdp.configuration_sdp import DEFAULTS_BEFORE_CHANGE
 from lerobot_sdp.spiking_unet import SpikingConditionalResidualBlock1d
 
 
@@ -146,7 +147,8 @@ def make_config(kind: str, features: dict, args, overrides: dict):
         mapping = {k: NormalizationMode.MIN_MAX for k in ("STATE", "ENV", "ACTION")}
         return DiffusionConfig(**common, normalization_mapping={"VISUAL": NormalizationMode.MEAN_STD, **mapping},
                                **overrides)
-    return SpikingDiffusionConfig(**common, **overrides)
+    # the variants were named against the defaults before these were turned on
+    return SpikingDiffusionConfig(**common, **{**DEFAULTS_BEFORE_CHANGE, **overrides})
 
 
 def load_split(meta: LeRobotDatasetMetadata, config, episodes: list[int]) -> dict[str, torch.Tensor]:

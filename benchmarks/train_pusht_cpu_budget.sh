@@ -6,9 +6,11 @@
 #
 #   DATASET_ROOT=~/data/pusht_keypoints OUT=~/runs STEPS=3000 bash benchmarks/train_pusht_cpu_budget.sh
 #
-# RUNS picks a subset (default: "sdp ann sdp_fixed sdp_ts1 sdp_ts2 sdp_ts8"; also sdp_paper, sdp_stagger,
-# sdp_condition_skip, sdp_stagger_condition_skip), SEED (1000)
-# the training seed, TRAIN_ARGS extra lerobot-train arguments for every run (e.g. --policy.lif_tau=1.0).
+# RUNS picks a subset (default: "sdp ann sdp_fixed sdp_ts1 sdp_ts2 sdp_ts8"; also sdp_paper, and
+# sdp_stagger / sdp_condition_skip, each with one of the two levers this release turned on), SEED (1000)
+# the training seed, TRAIN_ARGS extra lerobot-train arguments for every run (e.g. --policy.lif_tau=1.0;
+# "--policy.threshold_stagger=0 --policy.norm_over_time=false --policy.condition_skip=false" trains
+# the previous release's defaults).
 # The ANN recipe matches SDP's training choices (sample prediction, lr 1e-3).
 # Each run is then evaluated with lerobot-eval: EVAL_EPISODES (50) Push-T episodes, DDPM-100, seed 1000,
 # written to "$OUT/$name.eval/eval_info.json" (EVAL_EPISODES=0 skips it).
@@ -51,7 +53,6 @@ declare -A CONFIG=(
   [sdp_ts8]=sdp_pusht_keypoints_ts8.json
   [sdp_stagger]=sdp_pusht_keypoints_stagger.json
   [sdp_condition_skip]=sdp_pusht_keypoints_condition_skip.json
-  [sdp_stagger_condition_skip]=sdp_pusht_keypoints_stagger_condition_skip.json
 )
 mkdir -p "$OUT"
 for name in ${RUNS:-sdp ann sdp_fixed sdp_ts1 sdp_ts2 sdp_ts8}; do

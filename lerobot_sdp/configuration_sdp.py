@@ -11,6 +11,11 @@ from lerobot_sdp.neuron import SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
 
+# Fields whose default changed after checkpoints were saved without them: such a checkpoint's
+# config.json lacks the key, and its weights were trained with the value here, not today's
+# default (SpikingDiffusionPolicy.from_pretrained puts it back).
+DEFAULTS_BEFORE_CHANGE = {"threshold_stagger": 0.0, "norm_over_time": False, "condition_skip": False}
+
 
 @PreTrainedConfig.register_subclass("sdp")
 @dataclass
@@ -30,14 +35,23 @@ class SpikingDiffusionConfig(DiffusionConfig):
       [-1, 1], as in Chi et al. An ANN baseline should pass the same mapping.
     * ``pretrained_backbone_weights=None``: no ImageNet download for image inputs.
 
-    Three defaults differ from the paper because, measured on the real Push-T data
-    (``benchmarks/ablation.py``, README "What makes SDP train"), SDP does not learn with
-    them: the spike's surrogate gradient is spikingjelly's ``"atan"`` (Eq. 7's one-sided
-    rectangle gives no gradient to a neuron below its threshold), the denoiser predicts the
-    clean action (``prediction_type="sample"``; epsilon asks the binary network to carry the
-    noisy input through to a precision a spike code lacks), and the learning rate is 1e-3
-    (LeRobot's Diffusion preset, 1e-4, is tuned for the ANN). The paper as written is
-    ``configs/sdp_pusht_keypoints_paper.json``.
+    Six defaults differ from the paper because, measured on the real Push-T data (README
+    "What makes SDP train"), SDP learns far less without them:
+
+    * the spike's surrogate gradient is spikingjelly's ``"atan"`` (Eq. 7's one-sided rectangle
+      gives no gradient to a neuron below its threshold);
+    * the denoiser predicts the clean action (``prediction_type="sample"``; epsilon asks the
+      binary network to carry the noisy input through to a precision a spike code lacks);
+    * the learning rate is 1e-3 (LeRobot's Diffusion preset, 1e-4, is tuned for the ANN);
+    * ``threshold_stagger=0.5`` and ``norm_over_time=True``: a thermometer code over the T_S
+      steps instead of one bit repeated T_S times;
+    * ``condition_skip=True``: a linear map of the condition added to the decoded chunk, for
+      the last denoising steps, where the closed-loop gap to the ANN sits.
+
+    With the last three (3000 steps, three seeds) validation action MSE falls from 1.44x to
+    1.24x the matched ANN's and DDIM-10 coverage rises from 0.74x to 0.89x. The paper as
+    written is ``configs/sdp_pusht_keypoints_paper.json``. Checkpoints saved before a default
+    changed load with the value they were trained with (:data:`DEFAULTS_BEFORE_CHANGE`).
 
     SDP fields:
         snn_timesteps: T_S, SNN timesteps per denoiser call (paper: 4; Table III ablates 1-8).
@@ -107,9 +121,9 @@ class SpikingDiffusionConfig(DiffusionConfig):
     surrogate_window: float = 0.5
     surrogate_alpha: float | None = None
     threshold_lr: float | None = None
-    threshold_stagger: float = 0.0
-    norm_over_time: bool = False
-    condition_skip: bool = False
+    threshold_stagger: float = 0.5
+    norm_over_time: bool = True
+    condition_skip: bool = True
 
     def __post_init__(self):
         super().__post_init__()

@@ -14,17 +14,28 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
   weight files, weights that do not fit the configured architecture, naming the file
   and the missing, unexpected or mis-shaped keys (LeRobot's own loader is ``strict=False``
   and would run half-loaded), and weights saved with the residual block before commit
-  ``fd020fd``, which fit its shapes but meant another FiLM.
+  ``fd020fd``, which fit its shapes but meant another FiLM;
+* ``from_pretrained`` gives a checkpoint whose ``config.json`` predates a field of
+  ``DEFAULTS_BEFORE_CHANGE`` the value it was trained with, not today's default.
 """
 
+import json
+import logging
+import os
+from pathlib import Path
+
 import torch
+from huggingface_hub import hf_hub_download
+from huggingface_hub.constants import CONFIG_NAME
+from huggingface_hub.errors import HfHubHTTPError, HFValidationError
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.utils.device_utils import resolve_safetensors_device
 from safetensors import SafetensorError
 from safetensors.torch import load_model as load_model_as_safetensor
 from torch import Tensor
 
-from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
+from lerobot_sdp.configuration_sdp import DEFAULTS_BEFORE_CHANGE, SpikingDiffusionConfig
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
 
 
@@ -159,6 +170,27 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 )
 
     @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: PreTrainedConfig | None = None, **kwargs):
+        """LeRobot's loader; fields of ``DEFAULTS_BEFORE_CHANGE`` that the saved ``config.json``
+        lacks, and that ``config`` leaves at today's default, take their old value: the weights
+        were trained with it, and would otherwise run as another network."""
+        hub_kwargs = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
+        if config is None:
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **kwargs)
+        saved_keys = _saved_config_keys(str(pretrained_name_or_path), hub_kwargs)
+        if isinstance(config, SpikingDiffusionConfig) and saved_keys is not None:
+            for name, old_value in DEFAULTS_BEFORE_CHANGE.items():
+                default = SpikingDiffusionConfig.__dataclass_fields__[name].default
+                if name not in saved_keys and getattr(config, name) == default:
+                    logging.getLogger(__name__).warning(
+                        "%s of %s has no `%s` (saved before it existed): loading with %s=%r, the value "
+                        "it was trained with, not today's default %r.",
+                        CONFIG_NAME, pretrained_name_or_path, name, name, old_value, default,
+                    )
+                    setattr(config, name, old_value)
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
+    @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         try:
             missing, unexpected = load_model_as_safetensor(
@@ -183,3 +215,20 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             )
         return model
 
+
+
+_HUB_KWARGS = ("force_download", "resume_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
+
+
+def _saved_config_keys(name_or_path: str, hub_kwargs: dict) -> set[str] | None:
+    """The top-level keys of a checkpoint's config.json (local folder or Hub), None if it has none."""
+    if os.path.isdir(name_or_path):
+        path = Path(name_or_path) / CONFIG_NAME
+        if not path.is_file():
+            return None
+    else:
+        try:
+            path = hf_hub_download(repo_id=name_or_path, filename=CONFIG_NAME, **hub_kwargs)
+        except (HfHubHTTPError, HFValidationError, FileNotFoundError):  # not found: LeRobot's loader says so
+            return None
+    return set(json.loads(Path(path).read_text()))

@@ -10,6 +10,8 @@ from lerobot.policies.factory import get_policy_class, make_policy_config, make_
 from safetensors.torch import load_file, save_file
 
 from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
+from lerobot_sdp.configuration_sdp import DEFAULTS_BEFORE_CHANGE
+from lerobot_sdp.spiking_unet import SpikeGroupNorm
 
 from .conftest import ACTION_FEATURES, PUSHT_FEATURES, pusht_batch, small_config
 from .hub_cache import publish_to_cache
@@ -467,3 +469,47 @@ def test_a_condition_skip_checkpoint_round_trips_and_its_skip_is_not_dropped(tmp
     config.condition_skip = False  # the weights hold a skip that this architecture has no place for
     with pytest.raises(ValueError, match="unexpected keys.*condition_skip"):
         SpikingDiffusionPolicy.from_pretrained(tmp_path, config=config)
+
+
+def test_the_default_sdp_staggers_its_thresholds_normalizes_over_time_and_skips_the_condition():
+    unet = _policy().spiking_unet
+    assert unet.decoder.condition_skip is not None
+    assert {lif.threshold_stagger for _, lif in unet.lif_nodes()} == {0.5}
+    norms = [m for m in unet.modules() if isinstance(m, SpikeGroupNorm)]
+    assert norms and all(norm.over_time for norm in norms)
+    paper = SpikingDiffusionPolicy(small_config(**DEFAULTS_BEFORE_CHANGE)).spiking_unet
+    assert paper.decoder.condition_skip is None
+    assert {lif.threshold_stagger for _, lif in paper.lif_nodes()} == {0.0}
+
+
+def _without_keys(folder: Path, keys) -> None:
+    path = folder / "config.json"
+    saved = json.loads(path.read_text())
+    path.write_text(json.dumps({k: v for k, v in saved.items() if k not in keys}))
+
+
+def test_a_checkpoint_saved_before_the_defaults_changed_loads_as_it_was_trained(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    policy = _policy(**DEFAULTS_BEFORE_CHANGE)  # what the release before built with its defaults
+    policy.eval()
+    expected = _chunk(policy)
+    policy.save_pretrained(tmp_path / "saved")
+    _without_keys(tmp_path / "saved", DEFAULTS_BEFORE_CHANGE)  # that release's config.json had no such keys
+
+    loaded = SpikingDiffusionPolicy.from_pretrained(tmp_path / "saved")
+    assert {name: getattr(loaded.config, name) for name in DEFAULTS_BEFORE_CHANGE} == DEFAULTS_BEFORE_CHANGE
+    assert torch.equal(_chunk(loaded), expected)
+
+    # From the Hub, the config parsed first, as `lerobot-eval --policy.path=...` does
+    cache = tmp_path / "hub"
+    publish_to_cache(tmp_path / "saved", "someuser/sdp-before", cache)
+    config = PreTrainedConfig.from_pretrained("someuser/sdp-before", cache_dir=cache)
+    assert config.condition_skip is True  # parsed alone, the missing keys take today's defaults
+    loaded = SpikingDiffusionPolicy.from_pretrained("someuser/sdp-before", config=config, cache_dir=cache)
+    assert loaded.config.condition_skip is False and loaded.config.threshold_stagger == 0.0
+    assert torch.equal(_chunk(loaded), expected)
+
+    # a value the caller set on purpose is kept
+    config = PreTrainedConfig.from_pretrained(tmp_path / "saved")
+    config.threshold_stagger = 0.25
+    assert SpikingDiffusionPolicy.from_pretrained(tmp_path / "saved", config=config).config.threshold_stagger == 0.25
