@@ -12,7 +12,9 @@ same machine and in the same process, with medians over repeats:
   and the same with ``gradient_checkpointing`` for the ANN and SDP at T_S = 4 (``--memory-only``
   measures just that, with no timings, so it may run while the machine is busy);
 
-for the ANN and for SDP at T_S in {1, 2, 4, 8}, and reports SDP / ANN ratios. It also times the
+for the ANN, for SDP at T_S in {1, 2, 4, 8}, and for SDP at T_S = 4 with the defaults before
+``DEFAULTS_BEFORE_CHANGE`` (policy ``sdp_before``: no stagger, per-step GroupNorm, no condition
+skip), and reports ratios to the ANN. It also times the
 plain (unfused, per-step autograd) LIF against the fused one, and the cost of the spiking
 diagnostics that ``forward`` returns for ``lerobot-train``'s log. Runs on CUDA too when present.
 """
@@ -32,6 +34,7 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
 from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
+from lerobot_sdp.configuration_sdp import DEFAULTS_BEFORE_CHANGE
 from lerobot_sdp.neuron import LIFNode
 
 FEATURES = {
@@ -52,7 +55,8 @@ def make_policy(kind: str, dims, embed, device, snn_timesteps=4, gradient_checkp
     if kind == "ann":
         policy = DiffusionPolicy(DiffusionConfig(pretrained_backbone_weights=None, **common))
     else:
-        policy = SpikingDiffusionPolicy(SpikingDiffusionConfig(snn_timesteps=snn_timesteps, **common))
+        before = DEFAULTS_BEFORE_CHANGE if kind == "sdp_before" else {}
+        policy = SpikingDiffusionPolicy(SpikingDiffusionConfig(snn_timesteps=snn_timesteps, **before, **common))
     return policy.to(device)
 
 
@@ -157,7 +161,7 @@ def run(device, sizes, timesteps, repeats, ddpm_repeats, batch_size):
     for size in sizes:
         dims, embed = SIZES[size]
         batch = train_batch(batch_size, device)
-        variants = [("ann", None)] + [("sdp", ts) for ts in timesteps]
+        variants = [("ann", None)] + [("sdp", ts) for ts in timesteps] + [("sdp_before", 4)]
         for kind, ts in variants:
             policy = make_policy(kind, dims, embed, device, ts or 4)
             row = {"device": device, "size": size, "down_dims": list(dims), "policy": kind, "snn_timesteps": ts}
@@ -206,12 +210,12 @@ def checkpointing_memory(device, sizes, batch_size) -> list[dict]:
 
 
 def table(rows) -> str:
-    head = (f"{'device':<6} {'size':<8} {'policy':<7} {'T_S':>3} {'train s':>8} {'x ANN':>6} {'DDIM-10 s':>10} "
+    head = (f"{'device':<6} {'size':<8} {'policy':<10} {'T_S':>3} {'train s':>8} {'x ANN':>6} {'DDIM-10 s':>10} "
             f"{'x ANN':>6} {'DDPM-100 s':>10} {'x ANN':>6} {'saved MB':>9}")
     lines = [head]
     for r in rows:
         lines.append(
-            f"{r['device']:<6} {r['size']:<8} {r['policy']:<7} {r['snn_timesteps'] or '-':>3} "
+            f"{r['device']:<6} {r['size']:<8} {r['policy']:<10} {r['snn_timesteps'] or '-':>3} "
             f"{r['train_step_s']:8.3f} {r['train_step_s_vs_ann']:6.2f} {r['chunk_ddim10_s']:10.4f} "
             f"{r['chunk_ddim10_s_vs_ann']:6.2f} {r['chunk_ddpm100_s']:10.3f} {r['chunk_ddpm100_s_vs_ann']:6.2f} "
             f"{r['saved_activations_mb']:9.1f}"
