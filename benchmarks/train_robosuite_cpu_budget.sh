@@ -9,7 +9,9 @@
 #   lerobot-sdp-robosuite-demos --task Lift --n-episodes 200 --root ~/data/robosuite_lift
 #   TASK=lift DATASET_ROOT=~/data/robosuite_lift OUT=~/runs/robosuite STEPS=2000 bash benchmarks/train_robosuite_cpu_budget.sh
 #
-# TASK: lift or can (PickPlaceCan); RUNS (default "sdp ann"), SEED (1000), JOBS (2).
+# TASK: lift or can (PickPlaceCan); RUNS (default "sdp ann"), SEED (1000), JOBS (2), TRAIN_ARGS extra
+# lerobot-train arguments for every run. The SDP recipes keep the defaults before threshold_stagger,
+# norm_over_time and condition_skip were turned on, with which the README's table was measured.
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 : "${DATASET_ROOT:?set DATASET_ROOT to a dataset written by lerobot-sdp-robosuite-demos}"
@@ -30,7 +32,7 @@ run() {  # name config
     --dataset.repo_id="local/robosuite_${ROBOSUITE_TASK[$TASK],,}" --dataset.root="$DATASET_ROOT" \
     --policy.down_dims='[64,128,256]' --policy.diffusion_step_embed_dim=128 \
     --batch_size=64 --steps="$STEPS" --save_freq="$SAVE_FREQ" --log_freq=100 --seed="$SEED" \
-    --env_eval_freq=0 --num_workers=1 --output_dir="$OUT/$1" > "$OUT/$1.log" 2>&1
+    --env_eval_freq=0 --num_workers=1 --output_dir="$OUT/$1" ${TRAIN_ARGS:-} > "$OUT/$1.log" 2>&1
   echo "$1: $STEPS steps in $(( $(date +%s) - start )) s" | tee "$OUT/$1.wall_time"
   [ "$EVAL_EPISODES" -gt 0 ] || return 0
   start=$(date +%s)
