@@ -12,8 +12,8 @@ same machine and in the same process, with medians over repeats:
   and the same with ``gradient_checkpointing`` for the ANN and SDP at T_S = 4 (``--memory-only``
   measures just that, with no timings, so it may run while the machine is busy);
 
-for the ANN, for SDP at T_S in {1, 2, 4, 8}, and for SDP at T_S = 4 with the defaults before
-``DEFAULTS_BEFORE_CHANGE`` (policy ``sdp_before``: no stagger, per-step GroupNorm, no condition
+for the ANN, for SDP at T_S in {1, 2, 4, 8}, and for SDP at T_S = 4 with the previous defaults
+(policy ``sdp_before``: ``DEFAULTS_BEFORE_CHANGE``, no stagger, per-step GroupNorm, no condition
 skip), and reports ratios to the ANN. It also times the
 plain (unfused, per-step autograd) LIF against the fused one, and the cost of the spiking
 diagnostics that ``forward`` returns for ``lerobot-train``'s log. Runs on CUDA too when present.

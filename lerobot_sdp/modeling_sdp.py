@@ -216,7 +216,6 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         return model
 
 
-
 _HUB_KWARGS = ("force_download", "resume_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
 
 
