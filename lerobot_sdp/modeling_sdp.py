@@ -177,8 +177,10 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         hub_kwargs = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
         if config is None:
             config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **kwargs)
-        saved_keys = _saved_config_keys(str(pretrained_name_or_path), hub_kwargs)
-        if isinstance(config, SpikingDiffusionConfig) and saved_keys is not None:
+        saved_keys = None  # another policy type: __init__ refuses it, no config.json to read again
+        if isinstance(config, SpikingDiffusionConfig):
+            saved_keys = _saved_config_keys(str(pretrained_name_or_path), hub_kwargs)
+        if saved_keys is not None:
             for name, old_value in DEFAULTS_BEFORE_CHANGE.items():
                 default = SpikingDiffusionConfig.__dataclass_fields__[name].default
                 if name not in saved_keys and getattr(config, name) == default:
