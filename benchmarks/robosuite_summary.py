@@ -1,6 +1,6 @@
 """Collect a robosuite CPU-budget run folder into one JSON and a Markdown table.
 
-    python benchmarks/robosuite_summary.py ~/runs/robosuite/lift --output benchmarks/results/robosuite_lift.json
+    python -m benchmarks.robosuite_summary ~/runs/robosuite/lift --output benchmarks/results/robosuite/lift.json
 
 Reads, for each run NAME in the folder (as ``benchmarks/train_robosuite_cpu_budget.sh`` writes
 them): ``NAME/checkpoints/last/pretrained_model/train_config.json``, ``NAME.log`` (training wall
@@ -31,20 +31,35 @@ def main():
     rows = []
     for eval_info in sorted(args.folder.glob("*.eval/eval_info.json")):
         name = eval_info.parent.name.removesuffix(".eval")
-        train = json.loads((args.folder / name / "checkpoints/last/pretrained_model/train_config.json").read_text())
+        train = json.loads(
+            (args.folder / name / "checkpoints/last/pretrained_model/train_config.json").read_text()
+        )
         overall = json.loads(eval_info.read_text())["overall"]
-        rows.append({
-            "run": name, "policy": train["policy"]["type"], "task": train["env"]["task"],
-            "down_dims": train["policy"]["down_dims"], "steps": train["steps"], "batch_size": train["batch_size"],
-            "seed": train["seed"], "train_s": training_seconds(args.folder / f"{name}.log"),
-            "n_episodes": overall["n_episodes"], "pc_success": overall["pc_success"], "eval_s": overall["eval_s"],
-        })
+        rows.append(
+            {
+                "run": name,
+                "policy": train["policy"]["type"],
+                "task": train["env"]["task"],
+                "down_dims": train["policy"]["down_dims"],
+                "steps": train["steps"],
+                "batch_size": train["batch_size"],
+                "seed": train["seed"],
+                "train_s": training_seconds(args.folder / f"{name}.log"),
+                "n_episodes": overall["n_episodes"],
+                "pc_success": overall["pc_success"],
+                "eval_s": overall["eval_s"],
+            }
+        )
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(rows, indent=2) + "\n")
-    print("| run | policy | task | steps | train s | success | episodes | eval s |\n|---|---|---|---|---|---|---|---|")
+    print(
+        "| run | policy | task | steps | train s | success | episodes | eval s |\n|---|---|---|---|---|---|---|---|"
+    )
     for r in rows:
-        print(f"| {r['run']} | {r['policy']} | {r['task']} | {r['steps']} | {r['train_s']} | {r['pc_success']:.0f}% | "
-              f"{r['n_episodes']} | {r['eval_s']:.0f} |")
+        print(
+            f"| {r['run']} | {r['policy']} | {r['task']} | {r['steps']} | {r['train_s']} | {r['pc_success']:.0f}% | "
+            f"{r['n_episodes']} | {r['eval_s']:.0f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """SDP vs LeRobot's Diffusion Policy: training-step time, action-chunk latency, memory, in one process.
 
-    python benchmarks/speed.py                      # full table, writes outputs/speed/speed.json
-    python benchmarks/speed.py --quick              # small size, fewer repeats (a smoke run)
+    python -m benchmarks.speed                      # full table, writes outputs/speed/speed.json
+    python -m benchmarks.speed --quick              # small size, fewer repeats (a smoke run)
 
 For each U-Net size (the Push-T default (256, 512, 1024) and (64, 128, 256)) it times, on the
 same machine and in the same process, with medians over repeats:
@@ -12,18 +12,15 @@ same machine and in the same process, with medians over repeats:
   and the same with ``gradient_checkpointing`` for the ANN and SDP at T_S = 4 (``--memory-only``
   measures just that, with no timings, so it may run while the machine is busy);
 
-for the ANN, for SDP at T_S in {1, 2, 4, 8}, and for SDP at T_S = 4 with the previous defaults
-(policy ``sdp_before``: ``DEFAULTS_BEFORE_CHANGE``, no stagger, per-step GroupNorm, no condition
-skip), and reports ratios to the ANN. It also times the
+for the ANN, for SDP at T_S in {1, 2, 4, 8}, and for SDP at T_S = 4 without its three levers
+(policy ``sdp_no_levers``: ``threshold_stagger=0``, ``norm_over_time=False``,
+``condition_skip=False``), and reports ratios to the ANN. It also times the
 plain (unfused, per-step autograd) LIF against the fused one, and the cost of the spiking
 diagnostics that ``forward`` returns for ``lerobot-train``'s log. Runs on CUDA too when present.
 """
 
-from __future__ import annotations
-
 import argparse
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -33,9 +30,9 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
+from benchmarks.common import provenance
 from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
-from lerobot_sdp.configuration_sdp import DEFAULTS_BEFORE_CHANGE
-from lerobot_sdp.neuron import LIFNode
+from lerobot_sdp.spiking import LIFNode
 
 FEATURES = {
     "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
@@ -43,20 +40,29 @@ FEATURES = {
 }
 ACTION = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
 SIZES = {"default": ((256, 512, 1024), 256), "small": ((64, 128, 256), 128)}
+NO_LEVERS = {"threshold_stagger": 0.0, "norm_over_time": False, "condition_skip": False}
 
 
 def make_policy(kind: str, dims, embed, device, snn_timesteps=4, gradient_checkpointing=False):
     common = dict(
-        input_features=dict(FEATURES), output_features=dict(ACTION), device=device, down_dims=dims,
-        diffusion_step_embed_dim=embed, horizon=16, n_action_steps=8, n_obs_steps=2,
+        input_features=dict(FEATURES),
+        output_features=dict(ACTION),
+        device=device,
+        down_dims=dims,
+        diffusion_step_embed_dim=embed,
+        horizon=16,
+        n_action_steps=8,
+        n_obs_steps=2,
         gradient_checkpointing=gradient_checkpointing,
     )
     torch.manual_seed(0)
     if kind == "ann":
         policy = DiffusionPolicy(DiffusionConfig(pretrained_backbone_weights=None, **common))
     else:
-        before = DEFAULTS_BEFORE_CHANGE if kind == "sdp_before" else {}
-        policy = SpikingDiffusionPolicy(SpikingDiffusionConfig(snn_timesteps=snn_timesteps, **before, **common))
+        levers = NO_LEVERS if kind == "sdp_no_levers" else {}
+        policy = SpikingDiffusionPolicy(
+            SpikingDiffusionConfig(snn_timesteps=snn_timesteps, **levers, **common)
+        )
     return policy.to(device)
 
 
@@ -128,8 +134,13 @@ def time_chunk(policy, scheduler, steps, repeats, warmup, device):
 
     cfg = policy.config
     policy.diffusion.noise_scheduler = _make_noise_scheduler(
-        scheduler, num_train_timesteps=cfg.num_train_timesteps, beta_start=cfg.beta_start, beta_end=cfg.beta_end,
-        beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample, clip_sample_range=cfg.clip_sample_range,
+        scheduler,
+        num_train_timesteps=cfg.num_train_timesteps,
+        beta_start=cfg.beta_start,
+        beta_end=cfg.beta_end,
+        beta_schedule=cfg.beta_schedule,
+        clip_sample=cfg.clip_sample,
+        clip_sample_range=cfg.clip_sample_range,
         prediction_type=cfg.prediction_type,
     )
     policy.diffusion.num_inference_steps = steps
@@ -161,10 +172,16 @@ def run(device, sizes, timesteps, repeats, ddpm_repeats, batch_size):
     for size in sizes:
         dims, embed = SIZES[size]
         batch = train_batch(batch_size, device)
-        variants = [("ann", None)] + [("sdp", ts) for ts in timesteps] + [("sdp_before", 4)]
+        variants = [("ann", None)] + [("sdp", ts) for ts in timesteps] + [("sdp_no_levers", 4)]
         for kind, ts in variants:
             policy = make_policy(kind, dims, embed, device, ts or 4)
-            row = {"device": device, "size": size, "down_dims": list(dims), "policy": kind, "snn_timesteps": ts}
+            row = {
+                "device": device,
+                "size": size,
+                "down_dims": list(dims),
+                "policy": kind,
+                "snn_timesteps": ts,
+            }
             row["train_step_s"] = time_train_step(policy, batch, repeats, 2, device)
             if device == "cuda":
                 torch.cuda.reset_peak_memory_stats()
@@ -203,19 +220,23 @@ def checkpointing_memory(device, sizes, batch_size) -> list[dict]:
             row = {"device": device, "size": size, "policy": kind}
             for gc in (False, True):
                 policy = make_policy(kind, dims, embed, device, 4, gradient_checkpointing=gc)
-                row["saved_activations_gc_mb" if gc else "saved_activations_mb"] = saved_activation_mb(policy, batch)
+                row["saved_activations_gc_mb" if gc else "saved_activations_mb"] = saved_activation_mb(
+                    policy, batch
+                )
             rows.append(row)
             print(json.dumps(row), flush=True)
     return rows
 
 
 def table(rows) -> str:
-    head = (f"{'device':<6} {'size':<8} {'policy':<10} {'T_S':>3} {'train s':>8} {'x ANN':>6} {'DDIM-10 s':>10} "
-            f"{'x ANN':>6} {'DDPM-100 s':>10} {'x ANN':>6} {'saved MB':>9}")
+    head = (
+        f"{'device':<6} {'size':<8} {'policy':<22} {'T_S':>3} {'train s':>8} {'x ANN':>6} {'DDIM-10 s':>10} "
+        f"{'x ANN':>6} {'DDPM-100 s':>10} {'x ANN':>6} {'saved MB':>9}"
+    )
     lines = [head]
     for r in rows:
         lines.append(
-            f"{r['device']:<6} {r['size']:<8} {r['policy']:<10} {r['snn_timesteps'] or '-':>3} "
+            f"{r['device']:<6} {r['size']:<8} {r['policy']:<22} {r['snn_timesteps'] or '-':>3} "
             f"{r['train_step_s']:8.3f} {r['train_step_s_vs_ann']:6.2f} {r['chunk_ddim10_s']:10.4f} "
             f"{r['chunk_ddim10_s_vs_ann']:6.2f} {r['chunk_ddpm100_s']:10.3f} {r['chunk_ddpm100_s_vs_ann']:6.2f} "
             f"{r['saved_activations_mb']:9.1f}"
@@ -238,13 +259,18 @@ def main():
     parser.add_argument("--ddpm-repeats", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--memory-only", action="store_true",
-                        help="only the gradient_checkpointing memory table (no timings: safe on a busy machine)")
+    parser.add_argument(
+        "--memory-only",
+        action="store_true",
+        help="only the gradient_checkpointing memory table (no timings: safe on a busy machine)",
+    )
     parser.add_argument("--output", type=Path, default=Path("outputs/speed/speed.json"))
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    sizes, timesteps, repeats = (["small"], [1, 4], 3) if args.quick else (["default", "small"], [1, 2, 4, 8], args.repeats)
+    sizes, timesteps, repeats = (
+        (["small"], [1, 4], 3) if args.quick else (["default", "small"], [1, 2, 4, 8], args.repeats)
+    )
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     rows, memory = [], []
     for device in devices:
@@ -252,33 +278,19 @@ def main():
             rows += run(device, sizes, timesteps, repeats, min(args.ddpm_repeats, repeats), args.batch_size)
         memory += checkpointing_memory(device, sizes, args.batch_size)
     for r in memory:
-        print(f"{r['device']} {r['size']} {r['policy']}: saved activations {r['saved_activations_mb']:.1f} MB, "
-              f"with gradient_checkpointing {r['saved_activations_gc_mb']:.1f} MB "
-              f"({100 * (1 - r['saved_activations_gc_mb'] / r['saved_activations_mb']):.0f}% less)")
+        print(
+            f"{r['device']} {r['size']} {r['policy']}: saved activations {r['saved_activations_mb']:.1f} MB, "
+            f"with gradient_checkpointing {r['saved_activations_gc_mb']:.1f} MB "
+            f"({100 * (1 - r['saved_activations_gc_mb'] / r['saved_activations_mb']):.0f}% less)"
+        )
     if args.memory_only:
         args.output = args.output.with_name(args.output.stem + "_memory.json")
-    machine = {
-        "cpu": platform.processor() or platform.machine(),
-        "cpu_model": _cpu_model(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
-    }
     if rows:
         print(table(rows))
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps({"machine": machine, "rows": rows, "gradient_checkpointing": memory}, indent=2))
-    print(f"machine: {machine}\nwrote {args.output}")
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
+    record = {"provenance": provenance(), "rows": rows, "gradient_checkpointing": memory}
+    args.output.write_text(json.dumps(record, indent=2))
+    print(f"machine: {record['provenance']['machine']}\nwrote {args.output}")
 
 
 if __name__ == "__main__":

@@ -3,15 +3,15 @@
 # RoboMimic task, side by side, on a CPU budget: the recipes' settings (Chi et al.'s low-dim
 # setting) with a small U-Net (64, 128, 256), batch 64, STEPS steps, one torch thread per run. Each
 # run is then evaluated with lerobot-eval on EVAL_EPISODES (50) episodes of the task, seed 1000,
-# batches of 10 envs, DDPM-100, written to "$OUT/$name.eval/eval_info.json"; benchmarks/robosuite_summary.py
+# batches of 10 envs, DDPM-100, written to "$OUT/$name.eval/eval_info.json"; python -m benchmarks.robosuite_summary
 # then collects the folder into "$OUT/summary.json" and prints a table.
 #
 #   lerobot-sdp-robosuite-demos --task Lift --n-episodes 200 --root ~/data/robosuite_lift
 #   TASK=lift DATASET_ROOT=~/data/robosuite_lift OUT=~/runs/robosuite STEPS=2000 bash benchmarks/train_robosuite_cpu_budget.sh
 #
 # TASK: lift or can (PickPlaceCan); RUNS (default "sdp ann"), SEED (1000), JOBS (2), TRAIN_ARGS extra
-# lerobot-train arguments for every run. The SDP recipes keep the defaults before threshold_stagger,
-# norm_over_time and condition_skip were turned on, with which the README's table was measured.
+# lerobot-train arguments for every run. The SDP recipes set threshold_stagger=0, norm_over_time=false
+# and condition_skip=false, with which docs/robosuite.md's table was measured.
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 : "${DATASET_ROOT:?set DATASET_ROOT to a dataset written by lerobot-sdp-robosuite-demos}"
@@ -52,4 +52,4 @@ for name in ${RUNS:-sdp ann}; do
   run "$name" "${CONFIG[$name]}" &
 done
 wait
-python "$here/benchmarks/robosuite_summary.py" "$OUT" --output "$OUT/summary.json"
+PYTHONPATH="$here" python -m benchmarks.robosuite_summary "$OUT" --output "$OUT/summary.json"

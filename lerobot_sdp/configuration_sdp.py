@@ -1,5 +1,6 @@
 """Configuration of the Spiking Diffusion Policy (SDP), registered with LeRobot as ``"sdp"``."""
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -7,14 +8,9 @@ from lerobot.configs.types import NormalizationMode
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
-from lerobot_sdp.neuron import SURROGATES
+from lerobot_sdp.spiking.surrogate import SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
-
-# Fields whose default changed after checkpoints were saved without them: such a checkpoint's
-# config.json lacks the key, and its weights were trained with the value here, not today's
-# default (SpikingDiffusionPolicy.from_pretrained puts it back).
-DEFAULTS_BEFORE_CHANGE = {"threshold_stagger": 0.0, "norm_over_time": False, "condition_skip": False}
 
 
 @PreTrainedConfig.register_subclass("sdp")
@@ -35,8 +31,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
       [-1, 1], as in Chi et al. An ANN baseline should pass the same mapping.
     * ``pretrained_backbone_weights=None``: no ImageNet download for image inputs.
 
-    Six defaults differ from the paper because, measured on the real Push-T data (README
-    "What makes SDP train"), SDP learns far less without them:
+    Six defaults differ from the paper; without them SDP learns far less on the real Push-T
+    data (``docs/research/``):
 
     * the spike's surrogate gradient is spikingjelly's ``"atan"`` (Eq. 7's one-sided rectangle
       gives no gradient to a neuron below its threshold);
@@ -45,13 +41,10 @@ class SpikingDiffusionConfig(DiffusionConfig):
     * the learning rate is 1e-3 (LeRobot's Diffusion preset, 1e-4, is tuned for the ANN);
     * ``threshold_stagger=0.5`` and ``norm_over_time=True``: a thermometer code over the T_S
       steps instead of one bit repeated T_S times;
-    * ``condition_skip=True``: a linear map of the condition added to the decoded chunk, for
-      the last denoising steps, where the closed-loop gap to the ANN sits.
+    * ``condition_skip=True``: a linear map of the condition added to the decoded chunk, a float
+      path from the observed state to the near-term actions.
 
-    With the last three (3000 steps, three seeds) validation action MSE falls from 1.44x to
-    1.24x the matched ANN's and DDIM-10 coverage rises from 0.74x to 0.89x. The paper as
-    written is ``configs/sdp_pusht_keypoints_paper.json``. Checkpoints saved before a default
-    changed load with the value they were trained with (:data:`DEFAULTS_BEFORE_CHANGE`).
+    The paper as written is ``configs/sdp_pusht_keypoints_paper.json``.
 
     SDP fields:
         snn_timesteps: T_S, SNN timesteps per denoiser call (paper: 4; Table III ablates 1-8).
@@ -63,7 +56,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
             for ``"fixed"`` the constant threshold (> 0).
         threshold_offset: added to the fixed threshold (Table II sweeps -0.003 ... +0.003);
             must be 0 with ``"lcmt"``.
-        surrogate: the surrogate derivative of the spike (``lerobot_sdp.neuron.SURROGATES``):
+        surrogate: the surrogate derivative of the spike (``lerobot_sdp.spiking.SURROGATES``):
             ``"rect"`` is the paper's Eq. 7 (dS/dx = 1 for 0 <= u - theta <= w), one-sided, so a
             neuron below its threshold gets no gradient; ``"rect_symmetric"`` (|x| <= w/2),
             ``"triangle"`` (1 - |x|/w), ``"atan"`` and ``"sigmoid"`` (spikingjelly's forms).
@@ -74,7 +67,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
         threshold_lr: learning rate of the LCMT parameters m, which get their own optimizer
             group without weight decay (``get_optim_params``); None uses ``optimizer_lr``.
         threshold_stagger: spread s of fixed per-timestep threshold offsets, evenly spaced over
-            [-s/2, s/2] across the T_S steps (``lerobot_sdp.neuron.stagger_offsets``). Every
+            [-s/2, s/2] across the T_S steps (``lerobot_sdp.spiking.stagger_offsets``). Every
             layer gets the same current at every SNN step, so with one threshold (s = 0, the
             paper) a channel carries one bit T_S times over; staggered, a thermometer code.
         norm_over_time: every GroupNorm of the U-Net takes its statistics over all T_S steps
@@ -85,8 +78,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
             dimension and started at zero, to the decoding block's output. Near-term actions
             are close to a linear function of the observed state, which the spike code carries
             to the output only coarsely. Float MACs per denoiser call: condition size x horizon x
-            action size (5248 at the Results' Push-T size, where the ANN twin's U-Net takes
-            1.9e7). Not in the paper.
+            action size. Not in the paper.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -126,6 +118,16 @@ class SpikingDiffusionConfig(DiffusionConfig):
     condition_skip: bool = True
 
     def __post_init__(self):
+        try:
+            self._validate()
+        except ValueError as e:
+            # draccus (lerobot-train / lerobot-eval's parser) replaces this message with its own
+            # "could not decode" one; the log keeps the field's name in front of the user
+            logging.getLogger(__name__).error("invalid SDP config: %s", e)
+            raise
+
+    def _validate(self) -> None:
+        self._check_diffusion_fields()
         super().__post_init__()
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps - self.n_obs_steps + 1
@@ -134,7 +136,9 @@ class SpikingDiffusionConfig(DiffusionConfig):
         if not 0.0 <= self.lif_tau <= 1.0:
             raise ValueError(f"`lif_tau` must lie in [0, 1], got {self.lif_tau}.")
         if self.threshold_mode not in THRESHOLD_MODES:
-            raise ValueError(f"`threshold_mode` must be one of {THRESHOLD_MODES}, got {self.threshold_mode!r}.")
+            raise ValueError(
+                f"`threshold_mode` must be one of {THRESHOLD_MODES}, got {self.threshold_mode!r}."
+            )
         if self.threshold_mode == "lcmt":
             if not -1.0 < self.threshold_init < 1.0:
                 raise ValueError(
@@ -169,6 +173,48 @@ class SpikingDiffusionConfig(DiffusionConfig):
                 f"`n_action_steps` must be <= horizon - n_obs_steps + 1 = {self.horizon - self.n_obs_steps + 1}, "
                 f"got {self.n_action_steps}."
             )
+
+    def _check_diffusion_fields(self) -> None:
+        """The ``DiffusionConfig`` fields SDP uses, checked here: LeRobot checks few of them, and a
+        bad one would otherwise fail deep inside the U-Net, the scheduler or the action queue."""
+        for name in (
+            "n_obs_steps",
+            "horizon",
+            "n_action_steps",
+            "n_groups",
+            "diffusion_step_embed_dim",
+            "num_train_timesteps",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"`{name}` must be an integer >= 1, got {value!r}.")
+        if (
+            isinstance(self.kernel_size, bool)
+            or not isinstance(self.kernel_size, int)
+            or self.kernel_size % 2 == 0
+        ):
+            raise ValueError(
+                "`kernel_size` must be an odd integer >= 1 (the U-Net's convs pad kernel_size // 2 on "
+                f"each side to keep the horizon), got {self.kernel_size!r}."
+            )
+        dims = tuple(self.down_dims)
+        if not dims or any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in dims):
+            raise ValueError(f"`down_dims` must be a non-empty sequence of integers >= 1, got {dims}.")
+        if self.diffusion_step_embed_dim % 2:
+            raise ValueError(
+                "`diffusion_step_embed_dim` must be even (its sinusoidal embedding is sin and cos "
+                f"halves), got {self.diffusion_step_embed_dim}."
+            )
+        steps = self.num_inference_steps
+        if steps is not None and not (isinstance(steps, int) and 1 <= steps <= self.num_train_timesteps):
+            raise ValueError(
+                f"`num_inference_steps` must be None or an integer in [1, num_train_timesteps="
+                f"{self.num_train_timesteps}], got {steps!r}."
+            )
+        if not self.optimizer_lr > 0:
+            raise ValueError(f"`optimizer_lr` must be > 0, got {self.optimizer_lr}.")
+        if self.drop_n_last_frames is not None and self.drop_n_last_frames < 0:
+            raise ValueError(f"`drop_n_last_frames` must be None or >= 0, got {self.drop_n_last_frames}.")
 
     def validate_features(self) -> None:
         if self.robot_state_feature is None:

@@ -11,31 +11,23 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
 * observations that are missing, of the wrong shape or dtype, or hold NaN or inf, and
   non-finite generated actions, raise naming the key instead of reaching a robot;
 * ``from_pretrained`` refuses checkpoints that are not ``"sdp"``, unreadable (truncated)
-  weight files, weights that do not fit the configured architecture, naming the file
+  weight files and weights that do not fit the configured architecture, naming the file
   and the missing, unexpected or mis-shaped keys (LeRobot's own loader is ``strict=False``
-  and would run half-loaded), and weights saved with the residual block before commit
-  ``fd020fd``, which fit its shapes but meant another FiLM;
-* ``from_pretrained`` gives a checkpoint whose ``config.json`` predates a field of
-  ``DEFAULTS_BEFORE_CHANGE`` the value it was trained with, not today's default.
+  and would run half-loaded).
 """
 
 import json
-import logging
-import os
-from pathlib import Path
 
 import torch
-from huggingface_hub import hf_hub_download
-from huggingface_hub.constants import CONFIG_NAME
-from huggingface_hub.errors import HfHubHTTPError, HFValidationError
-from lerobot.configs.policies import PreTrainedConfig
+from huggingface_hub.errors import HFValidationError
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.utils.constants import ACTION
 from lerobot.utils.device_utils import resolve_safetensors_device
 from safetensors import SafetensorError
 from safetensors.torch import load_model as load_model_as_safetensor
 from torch import Tensor
 
-from lerobot_sdp.configuration_sdp import DEFAULTS_BEFORE_CHANGE, SpikingDiffusionConfig
+from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
 
 
@@ -77,9 +69,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
     def get_optim_params(self) -> list[dict]:
         """Two parameter groups: the network's weights, and the LCMT threshold parameters m.
 
-        m gets ``threshold_lr`` (None: the weights' ``optimizer_lr``; 10x and 0.1x were no
-        better in ``benchmarks/ablation.py``) and no weight decay, which would pull every
-        theta towards 0 whatever the loss says.
+        m gets ``threshold_lr`` (None: the weights' ``optimizer_lr``) and no weight decay,
+        which would pull every theta towards 0 whatever the loss says.
         """
         thresholds = [lif.m for _, lif in self.spiking_unet.lif_nodes() if lif.threshold_mode == "lcmt"]
         ids = {id(p) for p in thresholds}
@@ -96,11 +87,11 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         On CPU this turns on flush-to-zero for denormal floats (``torch.set_flush_denormal``,
         process-wide): backpropagation through the deep spiking layers of a trained SDP makes
         gradients below 1.2e-38, and x86 arithmetic on denormals is slow enough to make a
-        training step several times slower (README "Results"). Flushed values are < 1.2e-38.
+        training step several times slower. Flushed values are < 1.2e-38.
         """
         if self.diffusion.unet.decoder.conv.weight.device.type == "cpu":
             torch.set_flush_denormal(True)
-        self._check_observation(batch, finite=False)
+        self._check_observation(batch, history=True, training=True)
         loss, _ = super().forward(batch)
         return loss, self.spiking_diagnostics()
 
@@ -129,7 +120,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        self._check_observation(batch)
+        # from select_action the history is in the queues; called directly, it is in the batch
+        self._check_observation(batch, history=not any(self._queues.values()))
         actions = super().predict_action_chunk(batch, noise=noise)
         if not torch.isfinite(actions).all():
             raise FloatingPointError(
@@ -142,55 +134,73 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         # Checked on every call, not only when a new chunk is generated, so a bad sensor
         # reading fails at once instead of being queued for a later step.
-        self._check_observation(batch)
+        self._check_observation(batch, history=False)
+        self._check_batch_size(batch)
         return super().select_action(batch, noise=noise)
 
-    def _check_observation(self, batch: dict[str, Tensor], finite: bool = True) -> None:
-        """Every input feature present, with the configured trailing shape and the weights'
-        dtype, and (``finite``) no NaN or inf: a clear error naming the key, not a shape error
-        deep in the U-Net or a NaN action."""
+    def _check_observation(self, batch: dict[str, Tensor], history: bool, training: bool = False) -> None:
+        """Every input feature present as a tensor of the weights' dtype, shaped (batch,
+        n_obs_steps, *shape) with ``history`` or (batch, *shape) without, and free of NaN and
+        inf: a clear error naming the key, not a shape error deep in the U-Net or a NaN action."""
         dtype = self.diffusion.unet.decoder.conv.weight.dtype
-        for key, feature in self.config.input_features.items():
+        keys = [*self.config.input_features, *([ACTION] if training else [])]
+        for key in keys:
             if key not in batch:
                 inputs = sorted(self.config.input_features)
-                raise KeyError(f"observation `{key}` is missing; the policy's inputs are {inputs}.")
+                raise KeyError(f"`{key}` is missing from the batch; the policy's inputs are {inputs}.")
             value = batch[key]
-            n = len(feature.shape)
-            if tuple(value.shape[-n:]) != tuple(feature.shape) or value.ndim <= n:
+            if not isinstance(value, Tensor):
+                raise TypeError(
+                    f"`{key}` is a {type(value).__name__}; the policy expects a torch.Tensor of dtype {dtype} "
+                    "(for numpy: torch.from_numpy(x).float())."
+                )
+            if key == ACTION:
+                expected, where = (self.config.horizon, *self.config.action_feature.shape), " (horizon first)"
+            elif history:
+                expected = (self.config.n_obs_steps, *self.config.input_features[key].shape)
+                where = f" (n_obs_steps={self.config.n_obs_steps} observations on dim 1)"
+            else:
+                expected = tuple(self.config.input_features[key].shape)
+                where = " (one observation per env: select_action keeps the history)"
+            if tuple(value.shape[1:]) != expected or value.ndim != len(expected) + 1:
                 raise ValueError(
-                    f"observation `{key}` has shape {tuple(value.shape)}; the policy expects (batch, [n_obs_steps,] "
-                    f"{', '.join(map(str, feature.shape))})."
+                    f"`{key}` has shape {tuple(value.shape)}; the policy expects "
+                    f"(batch, {', '.join(map(str, expected))}){where}."
                 )
             if value.dtype != dtype:
-                raise TypeError(f"observation `{key}` has dtype {value.dtype}; the policy expects {dtype}.")
-            if finite and not torch.isfinite(value).all():
+                raise TypeError(f"`{key}` has dtype {value.dtype}; the policy expects {dtype}.")
+            if not torch.isfinite(value).all():
                 bad = (~torch.isfinite(value)).nonzero()[0].tolist()
+                what = "to train on it" if training else "to generate an action"
+                raise ValueError(f"`{key}` contains NaN or inf (first at index {bad}); refusing {what}.")
+
+    def _check_batch_size(self, batch: dict[str, Tensor]) -> None:
+        """The observation's batch is the one whose history and actions are queued."""
+        size = batch[next(iter(self.config.input_features))].shape[0]
+        for key, queue in self._queues.items():
+            if queue and queue[-1].shape[0] != size:
                 raise ValueError(
-                    f"observation `{key}` contains NaN or inf (first at index {bad}); refusing to generate an action."
+                    f"select_action got a batch of {size} observations, but the queued `{key}` holds a batch "
+                    f"of {queue[-1].shape[0]}; call policy.reset() when the batch changes (a new episode or "
+                    "another number of envs)."
                 )
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *, config: PreTrainedConfig | None = None, **kwargs):
-        """LeRobot's loader; fields of ``DEFAULTS_BEFORE_CHANGE`` that the saved ``config.json``
-        lacks, and that ``config`` leaves at today's default, take their old value: the weights
-        were trained with it, and would otherwise run as another network."""
-        hub_kwargs = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
-        if config is None:
-            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **kwargs)
-        saved_keys = None  # another policy type: __init__ refuses it, no config.json to read again
-        if isinstance(config, SpikingDiffusionConfig):
-            saved_keys = _saved_config_keys(str(pretrained_name_or_path), hub_kwargs)
-        if saved_keys is not None:
-            for name, old_value in DEFAULTS_BEFORE_CHANGE.items():
-                default = SpikingDiffusionConfig.__dataclass_fields__[name].default
-                if name not in saved_keys and getattr(config, name) == default:
-                    logging.getLogger(__name__).warning(
-                        "%s of %s has no `%s` (saved before it existed): loading with %s=%r, the value "
-                        "it was trained with, not today's default %r.",
-                        CONFIG_NAME, pretrained_name_or_path, name, name, old_value, default,
-                    )
-                    setattr(config, name, old_value)
-        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        """LeRobot's loader, with errors that name the checkpoint: a path that is neither a folder
+        nor a Hub repo id, and a damaged ``config.json``."""
+        try:
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        except HFValidationError as e:
+            raise FileNotFoundError(
+                f"no SDP checkpoint at {pretrained_name_or_path}: it is not a local folder, nor a Hub repo id "
+                f"({e})."
+            ) from e
+        except json.JSONDecodeError as e:
+            raise ValueError(
+                f"the config.json of {pretrained_name_or_path} is not valid JSON ({e}); the checkpoint is "
+                "damaged: save or download it again."
+            ) from e
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
@@ -201,14 +211,9 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         except SafetensorError as e:  # truncated or not a safetensors file
             raise ValueError(f"cannot read the weights file {model_file}: {e}") from e
         except RuntimeError as e:  # shape mismatches
-            raise ValueError(f"weights in {model_file} do not fit the configured SDP architecture: {e}") from e
-        if any(".cond_encoder." in key for key in unexpected):
             raise ValueError(
-                f"weights in {model_file} were saved by an SDP before commit fd020fd, whose FiLM layers "
-                "were named `cond_encoder` and (from commit fbc0b4d) computed (1 + scale) * h + bias; "
-                "this release's `film` layers compute scale * h + bias, so the weights would run as "
-                "another network. Retrain the policy with this release."
-            )
+                f"weights in {model_file} do not fit the configured SDP architecture: {e}"
+            ) from e
         if missing or unexpected:
             raise ValueError(
                 f"weights in {model_file} do not fit the configured SDP architecture.\n"
@@ -216,20 +221,3 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 f"  unexpected keys ({len(unexpected)}): {sorted(unexpected)[:20]}"
             )
         return model
-
-
-_HUB_KWARGS = ("force_download", "resume_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
-
-
-def _saved_config_keys(name_or_path: str, hub_kwargs: dict) -> set[str] | None:
-    """The top-level keys of a checkpoint's config.json (local folder or Hub), None if it has none."""
-    if os.path.isdir(name_or_path):
-        path = Path(name_or_path) / CONFIG_NAME
-        if not path.is_file():
-            return None
-    else:
-        try:
-            path = hf_hub_download(repo_id=name_or_path, filename=CONFIG_NAME, **hub_kwargs)
-        except (HfHubHTTPError, HFValidationError, FileNotFoundError):  # not found: LeRobot's loader says so
-            return None
-    return set(json.loads(Path(path).read_text()))

@@ -17,11 +17,11 @@ LIF node, never on two spike tensors (Fig. 3(b), which would give ternary values
 """
 
 import torch
-from torch.utils.checkpoint import checkpoint
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
-from lerobot_sdp.neuron import LIFNode, make_surrogate
+from lerobot_sdp.spiking import LIFNode, make_surrogate
 
 
 def fold_time(x: Tensor) -> Tensor:
@@ -63,13 +63,15 @@ class SpikeGroupNorm(nn.GroupNorm):
     def forward(self, x: Tensor) -> Tensor:
         if x.ndim == 3:  # T_S already folded into the batch
             if self.over_time:
-                raise ValueError(f"GroupNorm over time needs a (T_S, B, C, L) current, got shape {tuple(x.shape)}")
+                raise ValueError(
+                    f"GroupNorm over time needs a (T_S, B, C, L) current, got shape {tuple(x.shape)}"
+                )
             return super().forward(x)
-        t, b, c, l = x.shape
+        t, b, c, length = x.shape
         if not self.over_time:
             return unfold_time(super().forward(fold_time(x)), t)
-        y = super().forward(x.permute(1, 2, 0, 3).reshape(b, c, t * l))
-        return y.view(b, c, t, l).permute(2, 0, 1, 3)
+        y = super().forward(x.permute(1, 2, 0, 3).reshape(b, c, t * length))
+        return y.view(b, c, t, length).permute(2, 0, 1, 3)
 
 
 class ConvNormLIF(nn.Module):
@@ -91,10 +93,7 @@ class SpikingConditionalResidualBlock1d(nn.Module):
 
     The residual is the block input through a 1x1 conv and GN (identity when the channel
     count does not change), added to conv2's float output before the final LIF (Fig. 3(c)).
-    FiLM is Chi et al.'s, scale * h + bias, and every GroupNorm keeps PyTorch's init: an
-    earlier SDP scaled by (1 + scale) and started conv2's GroupNorm at gain 0.1, which made the
-    network's generated actions about twice as far off on held-out Push-T at the same budget
-    (``benchmarks/architecture_screen.py``, README "The residual block around the spikes").
+    FiLM is Chi et al.'s, scale * h + bias, and every GroupNorm keeps PyTorch's init.
     """
 
     def __init__(self, in_channels: int, out_channels: int, cond_dim: int, config):
@@ -170,7 +169,9 @@ class TemporalDecodingBlock(nn.Module):
     the observed state, which spikes carry to the output only coarsely.
     """
 
-    def __init__(self, in_channels: int, action_dim: int, snn_timesteps: int, cond_dim: int = 0, horizon: int = 0):
+    def __init__(
+        self, in_channels: int, action_dim: int, snn_timesteps: int, cond_dim: int = 0, horizon: int = 0
+    ):
         super().__init__()
         self.conv = nn.Conv1d(in_channels, action_dim, 1)
         self.timestep_weights = nn.Parameter(torch.full((snn_timesteps,), 1.0 / snn_timesteps))
@@ -219,26 +220,35 @@ class SpikingConditionalUnet1d(nn.Module):
             return SpikingConditionalResidualBlock1d(c_in, c_out, cond_dim, config)
 
         self.encoder = TemporalEncodingBlock(action_dim, dims[0], config)
-        in_out = list(zip([dims[0], *dims[:-1]], dims))
+        in_out = list(zip([dims[0], *dims[:-1]], dims, strict=True))
         self.down_modules = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(in_out):
             is_last = i == len(in_out) - 1
             downsample = (
                 nn.Identity() if is_last else ConvNormLIF(nn.Conv1d(c_out, c_out, 3, 2, 1), c_out, config)
             )
-            self.down_modules.append(nn.ModuleList([res_block(c_in, c_out), res_block(c_out, c_out), downsample]))
+            self.down_modules.append(
+                nn.ModuleList([res_block(c_in, c_out), res_block(c_out, c_out), downsample])
+            )
 
         self.mid_modules = nn.ModuleList([res_block(dims[-1], dims[-1]), res_block(dims[-1], dims[-1])])
 
         self.up_modules = nn.ModuleList()
         for c_out, c_in in reversed(in_out[1:]):
             upsample = ConvNormLIF(nn.ConvTranspose1d(c_out, c_out, 4, 2, 1), c_out, config)
-            self.up_modules.append(nn.ModuleList([res_block(c_in * 2, c_out), res_block(c_out, c_out), upsample]))
+            self.up_modules.append(
+                nn.ModuleList([res_block(c_in * 2, c_out), res_block(c_out, c_out), upsample])
+            )
 
         k = config.kernel_size
         self.final_conv = ConvNormLIF(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
-        self.decoder = TemporalDecodingBlock(dims[0], action_dim, config.snn_timesteps,
-                                             cond_dim if config.condition_skip else 0, config.horizon)
+        self.decoder = TemporalDecodingBlock(
+            dims[0],
+            action_dim,
+            config.snn_timesteps,
+            cond_dim if config.condition_skip else 0,
+            config.horizon,
+        )
 
     def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
         """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim)."""

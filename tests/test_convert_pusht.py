@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 import zarr
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-from lerobot_sdp.convert_pusht import PushTConversionError, convert_pusht, main, replay_recorded_state
+from lerobot_sdp.datasets.pusht import PushTConversionError, convert_pusht, main, replay_recorded_state
 
 
 def _write_zarr(path, n_episodes=2, length=12, images=False, **overrides):
@@ -45,7 +46,10 @@ def test_converts_a_written_zarr_and_loads(tmp_path):
     "overrides, match",
     [
         ({"data/action": None}, r"missing array `data/action`"),
-        ({"data/action": np.zeros((23, 2), np.float32)}, r"`data/action` has 23 frames but `data/state` has 24"),
+        (
+            {"data/action": np.zeros((23, 2), np.float32)},
+            r"`data/action` has 23 frames but `data/state` has 24",
+        ),
         ({"meta/episode_ends": np.array([12, 30])}, r"episode_ends`\[1\] = 30 is out of range"),
         ({"meta/episode_ends": np.array([12, 12, 24])}, r"episode_ends`\[1\] = 12 is out of range"),
     ],
@@ -97,15 +101,47 @@ def test_existing_dataset_is_not_overwritten_unless_asked(tmp_path, capsys):
     assert exit_info.value.code == 2
     assert "already exists" in capsys.readouterr().err
     assert (out / "keep.txt").read_text() == "mine"
-    main([str(src), "--root", str(out), "--overwrite", "--repo-id", "local/x"])
-    assert not (out / "keep.txt").exists() and (out / "meta" / "info.json").exists()
+    # --overwrite replaces a dataset, never a folder of something else
+    with pytest.raises(SystemExit):
+        main([str(src), "--root", str(out), "--overwrite"])
+    assert "is not a LeRobotDataset" in capsys.readouterr().err
+    assert (out / "keep.txt").read_text() == "mine"
+    dataset = tmp_path / "dataset"
+    main([str(src), "--root", str(dataset), "--repo-id", "local/x", "--max-episodes", "1"])
+    main([str(src), "--root", str(dataset), "--overwrite", "--repo-id", "local/x"])
+    assert LeRobotDatasetMetadata("local/x", root=dataset).total_episodes == 2
+
+
+@pytest.mark.parametrize("where", ["the input", "inside the input", "around the input"])
+def test_an_output_that_overlaps_the_input_is_refused_and_the_input_kept(tmp_path, capsys, where):
+    src = _write_zarr(tmp_path / "data" / "src.zarr")
+    before = sorted(p.relative_to(src) for p in src.rglob("*"))
+    root = {"the input": src, "inside the input": src / "out", "around the input": tmp_path / "data"}[where]
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(src), "--root", str(root), "--overwrite"])
+    assert exit_info.value.code == 2
+    assert f"overlaps the input {src}" in capsys.readouterr().err
+    assert sorted(p.relative_to(src) for p in src.rglob("*")) == before
+    assert list(tmp_path.rglob(".*partial*")) == []
+
+
+def test_an_output_that_cannot_be_written_is_named(tmp_path, capsys):
+    src = _write_zarr(tmp_path / "src.zarr")
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(SystemExit):
+        main([str(src), "--root", str(tmp_path / "a_file" / "out")])
+    err = capsys.readouterr().err
+    assert f"cannot write {tmp_path / 'a_file' / 'out'}" in err and "is a file" in err
+    assert "partial" not in err
 
 
 def test_real_pusht_episodes_match_gym_pusht_observations(tmp_path, require_shared_data):
-    import gymnasium as gym
     import gym_pusht  # noqa: F401
+    import gymnasium as gym
 
-    dataset = convert_pusht(require_shared_data, "local/pusht3", tmp_path / "pusht3", max_episodes=3, progress=False)
+    dataset = convert_pusht(
+        require_shared_data, "local/pusht3", tmp_path / "pusht3", max_episodes=3, progress=False
+    )
     source = zarr.open_group(require_shared_data, mode="r")
     ends = source["meta/episode_ends"][:3]
     state = source["data/state"][: ends[-1]]
@@ -122,14 +158,16 @@ def test_real_pusht_episodes_match_gym_pusht_observations(tmp_path, require_shar
         pusht.block.angle = state[i][4]  # the recorded pose, angle first (see replay_recorded_state)
         pusht.block.position = list(state[i][2:4])
         obs = pusht.get_obs()
-        np.testing.assert_allclose(env_state[i], obs["environment_state"], rtol=0, atol=1e-4, err_msg=f"frame {i}")
+        np.testing.assert_allclose(
+            env_state[i], obs["environment_state"], rtol=0, atol=1e-4, err_msg=f"frame {i}"
+        )
         np.testing.assert_allclose(agent[i], obs["agent_pos"], rtol=0, atol=1e-4, err_msg=f"frame {i}")
     np.testing.assert_allclose(np.stack(frames["action"]), action, atol=1e-6)
     done = np.stack(frames["next.done"]).ravel()
     assert done.sum() == 3 and done[ends - 1].all()
     reward = np.stack(frames["next.reward"]).ravel()
     success = np.stack(frames["next.success"]).ravel()
-    assert ((0 <= reward) & (reward <= 1)).all()
+    assert ((reward >= 0) & (reward <= 1)).all()
     assert (success == (reward >= 1.0)).all()  # success is coverage > 0.95, i.e. reward clipped at 1
     assert reward[ends - 1].min() > 0.8  # the human demonstrations end with the T on the goal
     # next.reward is the reward after the frame's action (LeRobot's `next.`, what lerobot-eval's
@@ -144,13 +182,17 @@ def test_real_pusht_episodes_match_gym_pusht_observations(tmp_path, require_shar
 
 def test_replayed_states_follow_the_recorded_physics(require_shared_data):
     """Replaying frame i exactly and stepping its action reaches frame i+1; legacy order does not."""
-    import gymnasium as gym
     import gym_pusht  # noqa: F401
+    import gymnasium as gym
 
     source = zarr.open_group(require_shared_data, mode="r")
     state, action = source["data/state"][:2000], source["data/action"][:2000]
     ends = set(source["meta/episode_ends"][:] - 1)
-    moving = [i for i in range(len(state) - 1) if i not in ends and np.abs(state[i + 1, 2:4] - state[i, 2:4]).sum() > 0.5]
+    moving = [
+        i
+        for i in range(len(state) - 1)
+        if i not in ends and np.abs(state[i + 1, 2:4] - state[i, 2:4]).sum() > 0.5
+    ]
     pusht = gym.make("gym_pusht/PushT-v0", obs_type="state").unwrapped
     exact, legacy = [], []
     for i in moving[:150]:

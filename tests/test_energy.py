@@ -8,8 +8,9 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUn
 from torch import nn
 
 from lerobot_sdp import SpikingDiffusionPolicy
-from lerobot_sdp.energy import ENERGY_PRESETS_PJ, OperationCounter, count_ann_twin, measure_energy, save_figures
-from lerobot_sdp.neuron import LIFNode
+from lerobot_sdp.energy import ENERGY_PRESETS_PJ, OperationCounter, count_ann_twin, measure_energy
+from lerobot_sdp.energy.figures import save_figures
+from lerobot_sdp.spiking import LIFNode
 
 from .conftest import pusht_batch, small_config
 
@@ -66,7 +67,7 @@ def _brute_force_accumulates(layer, spikes):
     (k,), (stride,), (pad,) = layer.kernel_size, layer.stride, layer.padding
     n, _, length = spikes.shape
     count = 0
-    for b, c, i in spikes.nonzero().tolist():
+    for _, _, i in spikes.nonzero().tolist():
         for tap in range(k):
             if isinstance(layer, nn.Conv1d):  # output o reads input o * stride + tap - pad
                 o, rem = divmod(i - tap + pad, stride)
@@ -81,7 +82,11 @@ def _brute_force_accumulates(layer, spikes):
 
 @pytest.mark.parametrize(
     "layer",
-    [nn.Conv1d(3, 4, 5, padding=2), nn.Conv1d(3, 4, 3, stride=2, padding=1), nn.ConvTranspose1d(3, 4, 4, 2, 1)],
+    [
+        nn.Conv1d(3, 4, 5, padding=2),
+        nn.Conv1d(3, 4, 3, stride=2, padding=1),
+        nn.ConvTranspose1d(3, 4, 4, 2, 1),
+    ],
     ids=["conv_k5", "conv_stride2", "conv_transpose"],
 )
 def test_spike_accumulates_match_a_spike_by_spike_count(layer):
@@ -150,7 +155,9 @@ def test_energy_matches_counts_made_another_way():
     def spike_conv_hook(layer, args, out):
         ones = torch.ones_like(layer.weight)
         if isinstance(layer, nn.ConvTranspose1d):
-            sops[0] += nn.functional.conv_transpose1d(args[0], ones, None, layer.stride, layer.padding).sum().item()
+            sops[0] += (
+                nn.functional.conv_transpose1d(args[0], ones, None, layer.stride, layer.padding).sum().item()
+            )
         else:
             sops[0] += nn.functional.conv1d(args[0], ones, None, layer.stride, layer.padding).sum().item()
 
@@ -160,7 +167,7 @@ def test_energy_matches_counts_made_another_way():
         float_macs[0] += flops.get_total_flops() / 2
 
     handles = []
-    for name, m in unet.named_modules():
+    for m in unet.modules():
         if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and m is not unet.encoder.conv:
             handles.append(m.register_forward_hook(spike_conv_hook))
         elif isinstance(m, nn.Linear) or m is unet.encoder.conv:
@@ -194,7 +201,9 @@ def test_silent_network_has_no_sops_downstream():
     assert spike_rows and all(r.sops == 0 and r.firing_rate == 0 for r in spike_rows)
     assert report.sops == 0
     e_mac = ENERGY_PRESETS_PJ["fp32-45nm"][1]
-    assert report.totals()["per_denoising_step"]["energy_snn_uJ"] == pytest.approx(e_mac * report.snn_float_macs * 1e-6)
+    assert report.totals()["per_denoising_step"]["energy_snn_uJ"] == pytest.approx(
+        e_mac * report.snn_float_macs * 1e-6
+    )
 
 
 def test_presets_and_override():
@@ -237,7 +246,9 @@ def test_image_encoder_share_is_resnet18s_macs():
     chunk = report.totals()["per_action_chunk"]
     e_enc = ENERGY_PRESETS_PJ["fp32-45nm"][1] * report.encoder_macs_per_chunk * 1e-6
     assert chunk["observation_encoder_uJ"] == pytest.approx(e_enc)
-    assert chunk["energy_snn_uJ"] == pytest.approx(2 * report.totals()["per_denoising_step"]["energy_snn_uJ"] + e_enc)
+    assert chunk["energy_snn_uJ"] == pytest.approx(
+        2 * report.totals()["per_denoising_step"]["energy_snn_uJ"] + e_enc
+    )
     assert chunk["reduction_pct"] < report.totals()["per_denoising_step"]["reduction_pct"]
 
 
@@ -248,3 +259,27 @@ def test_the_condition_skip_is_counted_as_float_macs():
     skip = policy.spiking_unet.decoder.condition_skip
     assert rows["decoder.condition_skip"].kind == "float"
     assert rows["decoder.condition_skip"].macs == skip.in_features * skip.out_features == (32 + 36) * 16 * 2
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(e_ac_pj=-1.0), r"`e_ac_pj` \(pJ per operation\) must be a finite number > 0, got -1.0"),
+        (dict(e_mac_pj=0.0), r"`e_mac_pj` \(pJ per operation\) must be a finite number > 0, got 0.0"),
+        (dict(e_mac_pj=float("nan")), r"`e_mac_pj`"),
+    ],
+)
+def test_energy_inputs_are_checked(kwargs, match, capsys):
+    from lerobot_sdp.energy.cli import main
+
+    policy = _policy()
+    with pytest.raises(ValueError, match=match):
+        measure_energy(policy, _obs_batches(1), progress=False, **kwargs)
+    with pytest.raises(ValueError, match="at least one batch"):
+        measure_energy(policy, [], progress=False)
+    # the CLI refuses before it loads anything: the checkpoint path need not exist
+    for flag in ("--n-batches", "--batch-size", "--num-inference-steps", "--e-ac-pj"):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--policy.path=nowhere", "--dataset.repo_id=local/none", flag, "0"])
+        assert exit_info.value.code == 2
+        assert f"{flag} " in capsys.readouterr().err

@@ -13,6 +13,8 @@ from safetensors.torch import load_file
 
 from .hub_cache import publish_to_cache
 
+pytestmark = pytest.mark.slow  # every test here needs a LeRobot CLI run in a subprocess
+
 BIN = Path(sys.executable).parent
 TINY_POLICY = [
     "--policy.down_dims=[16,32,64]",
@@ -25,10 +27,10 @@ TINY_POLICY = [
 
 def _run(tool, *args, env_extra=None, timeout=600):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", **(env_extra or {})}
-    proc = subprocess.run(
-        [str(BIN / tool), *args], capture_output=True, text=True, env=env, timeout=timeout
+    proc = subprocess.run([str(BIN / tool), *args], capture_output=True, text=True, env=env, timeout=timeout)
+    assert proc.returncode == 0, (
+        f"{tool} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     )
-    assert proc.returncode == 0, f"{tool} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     return proc.stdout + proc.stderr
 
 
@@ -36,13 +38,15 @@ def make_tiny_pusht_dataset(root: Path, n_episodes: int = 2, length: int = 40, i
     """A Push-T-shaped LeRobotDataset (keypoints in pixels) written with LeRobotDataset.create."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_sdp.convert_pusht import PUSHT_TASK, pusht_features
+    from lerobot_sdp.datasets.pusht import PUSHT_TASK, pusht_features
 
     rng = np.random.default_rng(0)
     features = pusht_features(images)
     if images:  # what LeRobot's pixels_agent_pos env gives a policy: the image and the agent position
         del features["observation.environment_state"]
-    dataset = LeRobotDataset.create(f"local/{root.name}", fps=10, features=features, root=root, use_videos=False)
+    dataset = LeRobotDataset.create(
+        f"local/{root.name}", fps=10, features=features, root=root, use_videos=False
+    )
     for _ in range(n_episodes):
         for i in range(length):
             frame = {
@@ -140,7 +144,9 @@ def test_resume_keeps_optimizer_state_and_thresholds(trained):
     )
     assert torch.nn.functional.cosine_similarity(w6 - w4, w4 - w2, dim=0) > 0.5
     assert (w6 - w4).norm() < (w4 - w2).norm()
-    assert not torch.allclose(_thresholds(step6 / "pretrained_model" / "model.safetensors"), torch.tensor(0.5))
+    assert not torch.allclose(
+        _thresholds(step6 / "pretrained_model" / "model.safetensors"), torch.tensor(0.5)
+    )
 
 
 def test_finetune_from_sdp_checkpoint(trained):
@@ -162,7 +168,10 @@ def test_finetune_from_sdp_checkpoint(trained):
         "--env_eval_freq=0",
         f"--output_dir={ft}",
     )
-    assert json.loads((ft / "checkpoints" / "000002" / "pretrained_model" / "config.json").read_text())["type"] == "sdp"
+    assert (
+        json.loads((ft / "checkpoints" / "000002" / "pretrained_model" / "config.json").read_text())["type"]
+        == "sdp"
+    )
 
 
 def _eval(policy_path, out_dir, env_extra=None, obs_type="environment_state_agent_pos"):
@@ -207,7 +216,11 @@ def test_lerobot_eval_from_hub_repo_id_offline(trained):
     tmp, _, out, _ = trained
     cache = tmp / "hf_cache"
     publish_to_cache(out / "checkpoints" / "000004" / "pretrained_model", "someuser/sdp-tiny", cache / "hub")
-    _eval("someuser/sdp-tiny", tmp / "eval_hub", env_extra={"HF_HOME": str(cache), "HF_HUB_CACHE": str(cache / "hub")})
+    _eval(
+        "someuser/sdp-tiny",
+        tmp / "eval_hub",
+        env_extra={"HF_HOME": str(cache), "HF_HUB_CACHE": str(cache / "hub")},
+    )
 
 
 def test_energy_command_on_a_trained_checkpoint(trained):
@@ -233,16 +246,25 @@ def test_energy_command_on_a_trained_checkpoint(trained):
 def test_energy_report_is_reproducible_with_its_seed(trained):
     """The diffusion noise sets the firing rates, so an unseeded report moved between runs of
     the same command (0.1% on the README's checkpoint); --seed fixes the frames and the noise."""
-    from lerobot_sdp.energy import main as energy_main
+    from lerobot_sdp.energy.cli import main as energy_main
 
     tmp, data, out, _ = trained
-    args = [f"--policy.path={out / 'checkpoints' / '000004' / 'pretrained_model'}", "--dataset.repo_id=local/tiny_pusht",
-            f"--dataset.root={data}", "--n-batches=1", "--batch-size=4", "--seed=3"]
+    args = [
+        f"--policy.path={out / 'checkpoints' / '000004' / 'pretrained_model'}",
+        "--dataset.repo_id=local/tiny_pusht",
+        f"--dataset.root={data}",
+        "--n-batches=1",
+        "--batch-size=4",
+        "--seed=3",
+    ]
     reports = []
     for i in range(2):
         energy_main([*args, f"--output-dir={tmp / f'energy_seed_{i}'}"])
         reports.append(json.loads((tmp / f"energy_seed_{i}" / "energy.json").read_text()))
-    assert reports[0]["totals"] == reports[1]["totals"] and reports[0]["totals"]["per_denoising_step"]["sops"] > 0
+    assert (
+        reports[0]["totals"] == reports[1]["totals"]
+        and reports[0]["totals"]["per_denoising_step"]["sops"] > 0
+    )
 
 
 def _train_two_steps(data: Path, out: Path, *extra: str) -> str:
@@ -267,7 +289,9 @@ def test_lerobot_train_with_amp_on_cpu(trained):
     """--policy.use_amp=true trains in bf16 autocast on CPU; the thresholds are saved in fp32."""
     tmp, data, _, _ = trained
     out = tmp / "train_amp"
-    log = _train_two_steps(data, out, "--policy.use_amp=true", "--policy.gradient_checkpointing=true", "--log_freq=1")
+    log = _train_two_steps(
+        data, out, "--policy.use_amp=true", "--policy.gradient_checkpointing=true", "--log_freq=1"
+    )
     model_dir = out / "checkpoints" / "000002" / "pretrained_model"
     config = json.loads((model_dir / "config.json").read_text())
     assert config["use_amp"] is True and config["gradient_checkpointing"] is True
@@ -283,7 +307,10 @@ def test_resume_from_a_missing_checkpoint_is_refused(tmp_path):
     missing = tmp_path / "nowhere" / "train_config.json"
     proc = subprocess.run(
         [str(BIN / "lerobot-train"), f"--config_path={missing}", "--resume=true"],
-        capture_output=True, text=True, env=env, timeout=300,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert proc.returncode != 0
     assert str(missing) in proc.stdout + proc.stderr
@@ -300,5 +327,37 @@ def test_image_sdp_trains_and_evaluates_on_pixels(tmp_path):
     config = json.loads((model_dir / "config.json").read_text())
     assert config["input_features"]["observation.image"]["shape"] == [3, 96, 96]
     assert config["pretrained_backbone_weights"] is None
-    assert any(k.startswith("diffusion.rgb_encoder.0.backbone.") for k in load_file(model_dir / "model.safetensors"))
+    assert any(
+        k.startswith("diffusion.rgb_encoder.0.backbone.") for k in load_file(model_dir / "model.safetensors")
+    )
     _eval(model_dir, tmp_path / "eval_pixels", obs_type="pixels_agent_pos")
+
+
+@pytest.mark.parametrize(
+    "flag, message",
+    [
+        ("--policy.snn_timesteps=0", "`snn_timesteps` must be an integer >= 1, got 0"),
+        ("--policy.surrogate=aton", "`surrogate` must be one of"),
+        ("--policy.kernel_size=4", "`kernel_size` must be an odd integer"),
+    ],
+)
+def test_lerobot_train_shows_the_config_fields_message(tmp_path, flag, message):
+    """draccus replaces a __post_init__ error with its own "could not decode" message; ours is logged."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    proc = subprocess.run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=sdp",
+            flag,
+            "--dataset.repo_id=local/none",
+            f"--dataset.root={tmp_path / 'none'}",
+            f"--output_dir={tmp_path / 'out'}",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert proc.returncode != 0
+    assert message in proc.stdout + proc.stderr
+    assert not (tmp_path / "out").exists()

@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
@@ -10,7 +11,6 @@ from lerobot.policies.factory import get_policy_class, make_policy_config, make_
 from safetensors.torch import load_file, save_file
 
 from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
-from lerobot_sdp.configuration_sdp import DEFAULTS_BEFORE_CHANGE
 from lerobot_sdp.spiking_unet import SpikeGroupNorm
 
 from .conftest import ACTION_FEATURES, PUSHT_FEATURES, pusht_batch, small_config
@@ -68,6 +68,19 @@ def test_defaults_are_the_pusht_lowdim_recipe():
         ("threshold_stagger", -0.5, "threshold_stagger"),
         ("down_dims", (30, 64, 128), "n_groups"),
         ("n_action_steps", 16, "n_action_steps"),
+        # DiffusionConfig's own fields, which failed deep in LeRobot or the U-Net before
+        ("n_obs_steps", 0, r"`n_obs_steps` must be an integer >= 1, got 0"),
+        ("n_action_steps", 0, r"`n_action_steps` must be an integer >= 1, got 0"),
+        ("kernel_size", 4, r"`kernel_size` must be an odd integer"),
+        (
+            "num_inference_steps",
+            0,
+            r"`num_inference_steps` must be None or an integer in \[1, num_train_timesteps=100\]",
+        ),
+        ("n_groups", 0, r"`n_groups` must be an integer >= 1, got 0"),
+        ("down_dims", (), r"`down_dims` must be a non-empty sequence"),
+        ("diffusion_step_embed_dim", 33, r"`diffusion_step_embed_dim` must be even"),
+        ("optimizer_lr", 0.0, r"`optimizer_lr` must be > 0"),
     ],
 )
 def test_config_rejects_bad_values_naming_the_field(field, value, match):
@@ -84,10 +97,16 @@ def test_fixed_threshold_config_is_valid_with_offset():
 def test_missing_features_are_named():
     with pytest.raises(ValueError, match="observation.state"):
         SpikingDiffusionPolicy(
-            small_config(input_features={"observation.environment_state": PUSHT_FEATURES["observation.environment_state"]})
+            small_config(
+                input_features={
+                    "observation.environment_state": PUSHT_FEATURES["observation.environment_state"]
+                }
+            )
         )
     with pytest.raises(ValueError, match="observation.environment_state"):
-        SpikingDiffusionPolicy(small_config(input_features={"observation.state": PUSHT_FEATURES["observation.state"]}))
+        SpikingDiffusionPolicy(
+            small_config(input_features={"observation.state": PUSHT_FEATURES["observation.state"]})
+        )
 
 
 def test_lerobot_factories_resolve_sdp():
@@ -99,10 +118,38 @@ def test_lerobot_factories_resolve_sdp():
         for k, ft in {**PUSHT_FEATURES, **ACTION_FEATURES}.items()
     }
     pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
-    out = pre({"observation.environment_state": torch.full((16,), 512.0), "observation.state": torch.zeros(2)})
+    out = pre(
+        {"observation.environment_state": torch.full((16,), 512.0), "observation.state": torch.zeros(2)}
+    )
     # ENV is MIN_MAX-normalised: 512 -> +1 (LeRobot's DiffusionConfig would leave it at 512).
     assert torch.allclose(out["observation.environment_state"], torch.ones(1, 16))
     assert torch.allclose(post(torch.ones(1, 2)), torch.full((1, 2), 512.0))
+
+
+def test_dataset_statistics_that_would_leave_a_feature_unscaled_are_refused():
+    """Through LeRobot's factory, as lerobot-train builds the processors from the dataset's stats."""
+    cfg = small_config()
+
+    def stats():
+        return {
+            k: {"min": torch.zeros(ft.shape), "max": torch.ones(ft.shape) * 512}
+            for k, ft in {**PUSHT_FEATURES, **ACTION_FEATURES}.items()
+        }
+
+    no_env = stats()
+    del no_env["observation.environment_state"]
+    with pytest.raises(
+        ValueError, match=r"no \['min', 'max'\] for `observation.environment_state`.*unnormalized"
+    ):
+        make_pre_post_processors(cfg, dataset_stats=no_env)
+    constant = stats()
+    constant["observation.state"]["max"][1] = 0.0
+    with pytest.raises(ValueError, match=r"`observation.state` is constant in the dataset at index \[1\]"):
+        make_pre_post_processors(cfg, dataset_stats=constant)
+    constant_action = stats()  # e.g. a rotation a scripted demonstrator never uses
+    constant_action["action"]["max"][0] = 0.0
+    pre, post = make_pre_post_processors(cfg, dataset_stats=constant_action)
+    assert post(torch.zeros(1, 2))[0, 0].item() == pytest.approx(0.0, abs=1e-6)
 
 
 def test_training_forward_logs_spiking_diagnostics():
@@ -112,7 +159,12 @@ def test_training_forward_logs_spiking_diagnostics():
     loss.backward()
     assert torch.isfinite(loss)
     assert set(info) == {
-        "firing_rate", "threshold_min", "threshold_mean", "threshold_max", "threshold_std", "threshold_std_max"
+        "firing_rate",
+        "threshold_min",
+        "threshold_mean",
+        "threshold_max",
+        "threshold_std",
+        "threshold_std_max",
     }
     assert 0.0 < info["firing_rate"] < 1.0
     assert info["threshold_min"] == pytest.approx(0.5) == info["threshold_max"]
@@ -122,7 +174,9 @@ def test_training_forward_logs_spiking_diagnostics():
     with torch.no_grad():
         lif.m[:2] = torch.tensor([-1.0, 1.0])  # this layer's theta now spans -0.707 .. 0.707
     info = policy.spiking_diagnostics()
-    assert info["threshold_min"] == pytest.approx(-2**-0.5) and info["threshold_max"] == pytest.approx(2**-0.5)
+    assert info["threshold_min"] == pytest.approx(-(2**-0.5)) and info["threshold_max"] == pytest.approx(
+        2**-0.5
+    )
     assert info["threshold_std_max"] == pytest.approx(lif.threshold.std(unbiased=False).item())
     n_layers = len(policy.spiking_unet.lif_nodes())
     assert info["threshold_std"] == pytest.approx(info["threshold_std_max"] / n_layers)
@@ -134,7 +188,10 @@ def test_thresholds_get_their_own_optimizer_group_without_weight_decay():
     weights, thresholds = optimizer.param_groups
     n_lif = len(policy.spiking_unet.lif_nodes())
     assert len(thresholds["params"]) == n_lif
-    assert all(p.shape == lif.m.shape for p, (_, lif) in zip(thresholds["params"], policy.spiking_unet.lif_nodes()))
+    assert all(
+        p.shape == lif.m.shape
+        for p, (_, lif) in zip(thresholds["params"], policy.spiking_unet.lif_nodes(), strict=True)
+    )
     assert (thresholds["lr"], thresholds["weight_decay"]) == (5e-3, 0.0)
     assert (weights["lr"], weights["weight_decay"]) == (1e-3, 1e-2)
     every = {id(p) for p in policy.diffusion.parameters()}
@@ -199,6 +256,41 @@ def test_nan_observation_raises_naming_the_key():
         policy.select_action(obs)
 
 
+def test_a_nan_in_a_training_batch_is_named_not_returned_as_a_nan_loss():
+    policy = _policy()
+    policy.train()
+    for key, index in (("observation.environment_state", (1, 0, 3)), ("action", (0, 5, 1))):
+        batch = pusht_batch()
+        batch[key][index] = float("nan")
+        with pytest.raises(
+            ValueError,
+            match=rf"`{key}` contains NaN or inf \(first at index \[{', '.join(map(str, index))}\]\); refusing to train",
+        ):
+            policy.forward(batch)
+
+
+def test_a_batch_of_another_size_without_reset_is_refused():
+    policy = _policy()
+    policy.eval()
+    policy.select_action(_obs())  # batch 1: history and 8 actions queued
+    four = {k: v.repeat(4, 1) for k, v in _obs().items()}
+    with pytest.raises(ValueError, match=r"batch of 4 observations.*batch of 1; call policy.reset\(\)"):
+        policy.select_action(four)
+    policy.reset()
+    assert policy.select_action(four).shape == (4, 2)
+
+
+def test_predict_action_chunk_on_a_batch_needs_its_history_axis():
+    policy = _policy()
+    policy.eval()
+    batch = pusht_batch()
+    batch["observation.state"] = batch["observation.state"][:, 0]  # no n_obs_steps axis
+    with pytest.raises(
+        ValueError, match=r"`observation.state` has shape \(\d+, 2\).*\(n_obs_steps=2 observations on dim 1\)"
+    ):
+        policy.predict_action_chunk(batch)
+
+
 def test_nan_weights_raise_instead_of_nan_action():
     policy = _policy()
     policy.eval()
@@ -244,8 +336,13 @@ def test_checkpoint_of_other_type_is_refused(tmp_path):
 
     ann = DiffusionPolicy(
         DiffusionConfig(
-            input_features=dict(PUSHT_FEATURES), output_features=dict(ACTION_FEATURES), device="cpu",
-            down_dims=(32, 64, 128), horizon=16, n_action_steps=8, pretrained_backbone_weights=None,
+            input_features=dict(PUSHT_FEATURES),
+            output_features=dict(ACTION_FEATURES),
+            device="cpu",
+            down_dims=(32, 64, 128),
+            horizon=16,
+            n_action_steps=8,
+            pretrained_backbone_weights=None,
         )
     )
     ann.save_pretrained(tmp_path)
@@ -261,19 +358,9 @@ def test_weights_that_do_not_fit_are_refused_naming_keys(tmp_path):
     weights.pop(dropped)
     weights["diffusion.unet.extra.weight"] = torch.zeros(1)
     save_file(weights, tmp_path / "model.safetensors")
-    with pytest.raises(ValueError, match=r"missing keys \(1\).*timestep_weights(.|\n)*unexpected keys \(1\).*extra"):
-        SpikingDiffusionPolicy.from_pretrained(tmp_path)
-
-
-def test_checkpoint_of_the_one_plus_scale_block_is_refused(tmp_path):
-    """A checkpoint saved before commit fd020fd has the same tensor shapes, but its FiLM layers
-    (then `cond_encoder`) meant (1 + scale) * h + bias: it must not load and run as another network."""
-    _policy().save_pretrained(tmp_path)
-    weights = load_file(tmp_path / "model.safetensors")
-    old = {k.replace(".film.", ".cond_encoder."): v for k, v in weights.items()}
-    assert old.keys() != weights.keys()
-    save_file(old, tmp_path / "model.safetensors")
-    with pytest.raises(ValueError, match=r"model\.safetensors were saved by an SDP before commit fd020fd(.|\n)*Retrain"):
+    with pytest.raises(
+        ValueError, match=r"missing keys \(1\).*timestep_weights(.|\n)*unexpected keys \(1\).*extra"
+    ):
         SpikingDiffusionPolicy.from_pretrained(tmp_path)
 
 
@@ -294,7 +381,9 @@ def test_policy_init_annotation_is_the_config_class():
     assert annotation is SpikingDiffusionConfig and issubclass(annotation, PreTrainedConfig)
 
 
-@pytest.mark.parametrize("horizon, n_action_steps, n_obs_steps, expected", [(16, 8, 2, 7), (32, 8, 2, 23), (16, 4, 1, 12)])
+@pytest.mark.parametrize(
+    "horizon, n_action_steps, n_obs_steps, expected", [(16, 8, 2, 7), (32, 8, 2, 23), (16, 4, 1, 12)]
+)
 def test_drop_n_last_frames_follows_the_horizon(horizon, n_action_steps, n_obs_steps, expected):
     cfg = small_config(horizon=horizon, n_action_steps=n_action_steps, n_obs_steps=n_obs_steps)
     assert cfg.drop_n_last_frames == expected
@@ -366,6 +455,7 @@ def test_training_and_inference_under_cpu_autocast():
     assert torch.isfinite(chunk).all() and chunk.abs().max() <= 1.0
 
 
+@pytest.mark.slow  # torch.compile on CPU
 def test_compiled_unet_matches_eager_on_cpu():
     """The fused LIF (a custom autograd.Function) and the firing-rate side effect under
     torch.compile: dynamo and AOTAutograd trace forward and backward. The "aot_eager" backend
@@ -396,14 +486,45 @@ def test_compiled_unet_matches_eager_on_cpu():
     assert counters["stats"]["unique_graphs"] >= 2  # training and inference graphs were compiled
 
 
-
 @pytest.mark.parametrize(
     "key, value, error, match",
     [
-        ("observation.state", torch.rand(1, 3), ValueError, r"`observation.state` has shape \(1, 3\).*\(batch, \[n_obs_steps,\] 2\)"),
-        ("observation.environment_state", torch.rand(16), ValueError, r"`observation.environment_state` has shape \(16,\)"),
-        ("observation.state", torch.rand(1, 2, dtype=torch.float64), TypeError, r"`observation.state` has dtype torch.float64.*float32"),
-        ("observation.state", torch.randint(0, 512, (1, 2)), TypeError, r"`observation.state` has dtype torch.int64"),
+        (
+            "observation.state",
+            torch.rand(1, 3),
+            ValueError,
+            r"`observation.state` has shape \(1, 3\); the policy expects \(batch, 2\)",
+        ),
+        (  # a history axis: select_action keeps the history itself
+            "observation.state",
+            torch.rand(1, 2, 2),
+            ValueError,
+            r"`observation.state` has shape \(1, 2, 2\).*\(batch, 2\) \(one observation per env",
+        ),
+        (
+            "observation.state",
+            np.zeros((1, 2), np.float32),
+            TypeError,
+            r"`observation.state` is a ndarray; the policy expects a torch.Tensor.*torch.from_numpy",
+        ),
+        (
+            "observation.environment_state",
+            torch.rand(16),
+            ValueError,
+            r"`observation.environment_state` has shape \(16,\)",
+        ),
+        (
+            "observation.state",
+            torch.rand(1, 2, dtype=torch.float64),
+            TypeError,
+            r"`observation.state` has dtype torch.float64.*float32",
+        ),
+        (
+            "observation.state",
+            torch.randint(0, 512, (1, 2)),
+            TypeError,
+            r"`observation.state` has dtype torch.int64",
+        ),
         ("observation.environment_state", None, KeyError, r"`observation.environment_state` is missing"),
     ],
 )
@@ -418,6 +539,20 @@ def test_observation_of_wrong_shape_dtype_or_missing_is_named(key, value, error,
     with pytest.raises(error, match=match):
         policy.select_action(obs)
     assert len(policy._queues["action"]) == 0  # nothing was queued
+
+
+def test_a_checkpoint_path_that_does_not_exist_is_named(tmp_path):
+    missing = tmp_path / "nowhere" / "pretrained_model"
+    with pytest.raises(FileNotFoundError, match=rf"no SDP checkpoint at {missing}: it is not a local folder"):
+        SpikingDiffusionPolicy.from_pretrained(missing)
+
+
+def test_a_truncated_config_json_is_named(tmp_path):
+    _policy().save_pretrained(tmp_path)
+    config = tmp_path / "config.json"
+    config.write_text(config.read_text()[:40])
+    with pytest.raises(ValueError, match=rf"the config.json of {tmp_path} is not valid JSON.*damaged"):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path)
 
 
 def test_truncated_weights_file_is_refused_naming_it(tmp_path):
@@ -477,39 +612,8 @@ def test_the_default_sdp_staggers_its_thresholds_normalizes_over_time_and_skips_
     assert {lif.threshold_stagger for _, lif in unet.lif_nodes()} == {0.5}
     norms = [m for m in unet.modules() if isinstance(m, SpikeGroupNorm)]
     assert norms and all(norm.over_time for norm in norms)
-    paper = SpikingDiffusionPolicy(small_config(**DEFAULTS_BEFORE_CHANGE)).spiking_unet
+    paper = SpikingDiffusionPolicy(
+        small_config(threshold_stagger=0.0, norm_over_time=False, condition_skip=False)
+    ).spiking_unet
     assert paper.decoder.condition_skip is None
     assert {lif.threshold_stagger for _, lif in paper.lif_nodes()} == {0.0}
-
-
-def _without_keys(folder: Path, keys) -> None:
-    path = folder / "config.json"
-    saved = json.loads(path.read_text())
-    path.write_text(json.dumps({k: v for k, v in saved.items() if k not in keys}))
-
-
-def test_a_checkpoint_saved_before_the_defaults_changed_loads_as_it_was_trained(tmp_path, monkeypatch):
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    policy = _policy(**DEFAULTS_BEFORE_CHANGE)  # what the release before built with its defaults
-    policy.eval()
-    expected = _chunk(policy)
-    policy.save_pretrained(tmp_path / "saved")
-    _without_keys(tmp_path / "saved", DEFAULTS_BEFORE_CHANGE)  # that release's config.json had no such keys
-
-    loaded = SpikingDiffusionPolicy.from_pretrained(tmp_path / "saved")
-    assert {name: getattr(loaded.config, name) for name in DEFAULTS_BEFORE_CHANGE} == DEFAULTS_BEFORE_CHANGE
-    assert torch.equal(_chunk(loaded), expected)
-
-    # From the Hub, the config parsed first, as `lerobot-eval --policy.path=...` does
-    cache = tmp_path / "hub"
-    publish_to_cache(tmp_path / "saved", "someuser/sdp-before", cache)
-    config = PreTrainedConfig.from_pretrained("someuser/sdp-before", cache_dir=cache)
-    assert config.condition_skip is True  # parsed alone, the missing keys take today's defaults
-    loaded = SpikingDiffusionPolicy.from_pretrained("someuser/sdp-before", config=config, cache_dir=cache)
-    assert loaded.config.condition_skip is False and loaded.config.threshold_stagger == 0.0
-    assert torch.equal(_chunk(loaded), expected)
-
-    # a value the caller set on purpose is kept
-    config = PreTrainedConfig.from_pretrained(tmp_path / "saved")
-    config.threshold_stagger = 0.25
-    assert SpikingDiffusionPolicy.from_pretrained(tmp_path / "saved", config=config).config.threshold_stagger == 0.25

@@ -20,8 +20,8 @@ if importlib.util.find_spec("robosuite") is None:
         allow_module_level=True,
     )
 
-from lerobot_sdp.robosuite_demos import record_demos  # noqa: E402
-from lerobot_sdp.robosuite_env import TASKS, RobosuiteEnv, RobosuiteGymEnv  # noqa: E402
+from lerobot_sdp.envs.robosuite_demos import record_demos  # noqa: E402
+from lerobot_sdp.envs.robosuite_env import TASKS, RobosuiteEnv, RobosuiteGymEnv  # noqa: E402
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -76,18 +76,27 @@ def test_pixels_and_render_come_from_the_agentview_camera():
     assert RobosuiteEnv(obs_type="pixels_agent_pos").features["pixels"].shape == obs["pixels"].shape
 
 
+@pytest.mark.slow
 def test_without_a_gl_backend_rendering_fails_clearly_and_low_dim_still_runs():
     code = (
-        "from lerobot_sdp.robosuite_env import RobosuiteGymEnv\n"
+        "from lerobot_sdp.envs.robosuite_env import RobosuiteGymEnv\n"
         "RobosuiteGymEnv('Lift', render_mode=None).reset(seed=0)\n"
         "print('low-dim ok', flush=True)\n"
         "RobosuiteGymEnv('Lift')\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"})  # no libOSMesa here
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"},
+    )  # no libOSMesa here
     assert "low-dim ok" in proc.stdout, proc.stderr[-3000:]
     assert proc.returncode != 0
-    assert "RuntimeError: robosuite could not open an offscreen OpenGL context with MUJOCO_GL='osmesa'" in proc.stderr
+    assert (
+        "RuntimeError: robosuite could not open an offscreen OpenGL context with MUJOCO_GL='osmesa'"
+        in proc.stderr
+    )
     assert "lerobot-eval always renders" in proc.stderr
 
 
@@ -105,6 +114,7 @@ def lift_demos(tmp_path_factory):
     return root, out
 
 
+@pytest.mark.slow
 def test_demo_generation_writes_successful_episodes_with_the_env_features(lift_demos):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -125,12 +135,15 @@ def test_demo_generation_writes_successful_episodes_with_the_env_features(lift_d
     actions = np.stack([dataset.hf_dataset[int(i)]["action"] for i in range(len(dataset))])
     assert np.abs(actions).max() <= 1.0 and set(np.unique(actions[:, -1])) == {-1.0, 1.0}
     # the episodes differ (seeded placements, gains, noise)
-    first = [np.asarray(dataset.hf_dataset[int(i)]["observation.environment_state"]) for i in (0, ends[0] + 1)]
+    first = [
+        np.asarray(dataset.hf_dataset[int(i)]["observation.environment_state"]) for i in (0, ends[0] + 1)
+    ]
     assert not np.allclose(first[0], first[1])
 
 
+@pytest.mark.slow
 def test_failed_episodes_are_dropped_and_too_few_successes_leave_nothing(tmp_path, monkeypatch):
-    from lerobot_sdp import robosuite_demos
+    from lerobot_sdp.envs import robosuite_demos
 
     real = robosuite_demos.run_scripted_episode
 
@@ -147,7 +160,7 @@ def test_failed_episodes_are_dropped_and_too_few_successes_leave_nothing(tmp_pat
 
 
 def test_interrupted_demo_generation_leaves_nothing(tmp_path, monkeypatch):
-    from lerobot_sdp import robosuite_demos
+    from lerobot_sdp.envs import robosuite_demos
 
     real, calls = robosuite_demos.run_scripted_episode, []
 
@@ -171,15 +184,34 @@ def test_sdp_trains_on_demos_and_evaluates_in_robosuite(lift_demos, tmp_path):
 
     root, _ = lift_demos
     out = tmp_path / "train"
-    _run("lerobot-train", "--policy.type=sdp", "--dataset.repo_id=local/robosuite_lift", f"--dataset.root={root}",
-         *TINY_POLICY, "--steps=4", "--batch_size=8", "--num_workers=0", "--save_freq=2", "--log_freq=1",
-         f"--output_dir={out}")
+    _run(
+        "lerobot-train",
+        "--policy.type=sdp",
+        "--dataset.repo_id=local/robosuite_lift",
+        f"--dataset.root={root}",
+        *TINY_POLICY,
+        "--steps=4",
+        "--batch_size=8",
+        "--num_workers=0",
+        "--save_freq=2",
+        "--log_freq=1",
+        f"--output_dir={out}",
+    )
     videos = {}
     for step in ("000002", "000004"):
         eval_dir = tmp_path / f"eval_{step}"
-        _run("lerobot-eval", f"--policy.path={out}/checkpoints/{step}/pretrained_model", "--env.type=robosuite",
-             "--env.task=Lift", "--env.episode_length=16", "--eval.n_episodes=2", "--eval.batch_size=2",
-             "--eval.use_async_envs=false", "--policy.device=cpu", f"--output_dir={eval_dir}")
+        _run(
+            "lerobot-eval",
+            f"--policy.path={out}/checkpoints/{step}/pretrained_model",
+            "--env.type=robosuite",
+            "--env.task=Lift",
+            "--env.episode_length=16",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            "--eval.use_async_envs=false",
+            "--policy.device=cpu",
+            f"--output_dir={eval_dir}",
+        )
         overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
         assert overall["n_episodes"] == 2 and overall["pc_success"] == 0.0  # 16 steps cannot lift the cube
         videos[step] = [hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in overall["video_paths"]]
@@ -187,7 +219,7 @@ def test_sdp_trains_on_demos_and_evaluates_in_robosuite(lift_demos, tmp_path):
 
 
 def test_bad_demo_arguments_are_refused_naming_them(tmp_path, capsys):
-    from lerobot_sdp.robosuite_demos import main
+    from lerobot_sdp.envs.robosuite_demos import main
 
     with pytest.raises(SystemExit) as exit_info:
         main(["--task", "Lift", "--n-episodes", "0", "--root", str(tmp_path / "none")])
@@ -198,13 +230,18 @@ def test_bad_demo_arguments_are_refused_naming_them(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["--task", "Lift", "--n-episodes", "1", "--root", str(existing)])
     assert exit_info.value.code == 2 and "already exists; pass --overwrite" in capsys.readouterr().err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["existing"] and (existing / "keep.txt").read_text() == "mine"
+    assert (
+        sorted(p.name for p in tmp_path.iterdir()) == ["existing"]
+        and (existing / "keep.txt").read_text() == "mine"
+    )
     with pytest.raises(SystemExit):
         main(["--task", "NutAssemblySquare", "--root", str(tmp_path / "nut")])
     assert "invalid choice: 'NutAssemblySquare'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("recipe", sorted(Path(__file__).parent.parent.glob("configs/*_robosuite_*.json")), ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "recipe", sorted(Path(__file__).parent.parent.glob("configs/*_robosuite_*.json")), ids=lambda p: p.name
+)
 def test_robosuite_recipes_decode_to_the_env_type(recipe):
     import draccus
     from lerobot.envs.configs import EnvConfig
@@ -213,5 +250,7 @@ def test_robosuite_recipes_decode_to_the_env_type(recipe):
     env = draccus.decode(EnvConfig, section["env"])
     task = {"lift": "Lift", "can": "PickPlaceCan"}[recipe.stem.rsplit("_", 1)[1]]
     assert isinstance(env, RobosuiteEnv) and env.task == task and env.episode_length == TASKS[task].horizon
-    assert section["dataset"]["repo_id"] == f"local/robosuite_{task.lower()}"  # lerobot-sdp-robosuite-demos' default
+    assert (
+        section["dataset"]["repo_id"] == f"local/robosuite_{task.lower()}"
+    )  # lerobot-sdp-robosuite-demos' default
     assert section["eval"]["use_async_envs"] is False

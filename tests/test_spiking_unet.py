@@ -6,11 +6,11 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUn
 from torch import nn
 
 from lerobot_sdp import SpikingDiffusionPolicy
-from lerobot_sdp.neuron import SURROGATES
+from lerobot_sdp.spiking import SURROGATES
 from lerobot_sdp.spiking_unet import (
     ConvNormLIF,
-    SpikingConditionalResidualBlock1d,
     SpikeGroupNorm,
+    SpikingConditionalResidualBlock1d,
     SpikingConditionalUnet1d,
     TemporalDecodingBlock,
 )
@@ -161,8 +161,12 @@ def _frozen_tensors(policy, steps=3):
 
 
 THRESHOLDS = [  # (mode, init, offset): LCMT inits across (0, 1) and Table II's fixed offsets
-    ("lcmt", 0.05, 0.0), ("lcmt", 0.3, 0.0), ("lcmt", 0.7, 0.0), ("lcmt", 0.95, 0.0),
-    ("fixed", 0.5, -0.003), ("fixed", 0.3, 0.003),
+    ("lcmt", 0.05, 0.0),
+    ("lcmt", 0.3, 0.0),
+    ("lcmt", 0.7, 0.0),
+    ("lcmt", 0.95, 0.0),
+    ("fixed", 0.5, -0.003),
+    ("fixed", 0.3, 0.003),
 ]
 
 
@@ -222,7 +226,11 @@ def test_a_spiking_unet_uses_its_timesteps_only_with_staggered_thresholds():
 def test_gradients_reach_every_parameter_including_thresholds():
     unet, _ = _unet()
     unet(*_inputs()).pow(2).mean().backward()
-    dead = [n for n, p in unet.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or not p.grad.any()]
+    dead = [
+        n
+        for n, p in unet.named_parameters()
+        if p.grad is None or not torch.isfinite(p.grad).all() or not p.grad.any()
+    ]
     assert dead == []
     assert all(lif.m.grad.abs().min() > 0 for _, lif in unet.lif_nodes())  # every channel's threshold
 

@@ -1,0 +1,1 @@
+"""Research probes behind ``docs/research/``: ``python -m benchmarks.research.<name>``."""

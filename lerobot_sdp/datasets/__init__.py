@@ -1,0 +1,1 @@
+"""Datasets: the Push-T converter (``lerobot-sdp-convert-pusht``) and writing a dataset through a staging folder."""

@@ -1,0 +1,205 @@
+"""The energy model of the paper's Eq. 12-13 and the report of one measurement.
+
+    E_SNN = E_AC x SOPs + E_MAC x float MACs,    E_ANN = E_MAC x AOPs,
+
+where AOPs are the MACs of LeRobot's ``DiffusionConditionalUnet1d`` at the same dims, counted
+by the same hooks (:mod:`lerobot_sdp.energy.counting`). The float MACs, which the paper leaves
+out, are the encoding conv, the diffusion-step MLP, the FiLM linears and the condition skip.
+Per-operation energies are in picojoules, 45 nm (Horowitz, ISSCC 2014): fp32 E_AC = 0.9 pJ
+(32-bit float add), E_MAC = 4.6 pJ (mult + add). The paper prints them as "uJ"; they are
+picojoules per operation. The model counts arithmetic only, not memory traffic.
+
+Counts are per sample and per denoising step; a chunk is ``num_inference_steps`` steps plus,
+for image policies, one pass of the observation encoder (the same float ANN for SDP and the
+ANN baseline, so it is reported as its own share).
+"""
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+from lerobot_sdp.energy.counting import LayerCount, OperationCounter, count_ann_twin, spike_input_layers
+
+# (E_AC, E_MAC) in picojoules per operation, 45 nm (Horowitz, ISSCC 2014).
+ENERGY_PRESETS_PJ = {
+    "fp32-45nm": (0.9, 4.6),  # 32-bit float: add 0.9, mult 3.7
+    "fp16-45nm": (0.4, 1.5),  # 16-bit float: add 0.4, mult 1.1
+    "int8-45nm": (0.03, 0.23),  # 8-bit int: add 0.03, mult 0.2
+}
+
+
+@dataclass
+class EnergyReport:
+    """Operation counts and energy of the SDP denoiser against its ANN twin."""
+
+    preset: str
+    e_ac_pj: float
+    e_mac_pj: float
+    snn_timesteps: int
+    num_inference_steps: int
+    n_samples: int
+    snn_layers: list[LayerCount]
+    ann_layers: list[LayerCount]
+    encoder_macs_per_chunk: float = 0.0
+    thresholds: dict[str, list[float]] = field(default_factory=dict)
+
+    @property
+    def sops(self) -> float:
+        return sum(r.sops for r in self.snn_layers)
+
+    @property
+    def snn_float_macs(self) -> float:
+        return sum(r.float_macs for r in self.snn_layers)
+
+    @property
+    def ann_macs(self) -> float:
+        return sum(r.macs for r in self.ann_layers)
+
+    def totals(self) -> dict:
+        e_snn = (self.e_ac_pj * self.sops + self.e_mac_pj * self.snn_float_macs) * 1e-6  # uJ
+        e_ann = self.e_mac_pj * self.ann_macs * 1e-6
+        e_enc = self.e_mac_pj * self.encoder_macs_per_chunk * 1e-6
+        steps = self.num_inference_steps
+        spike_rows = [r for r in self.snn_layers if r.kind == "spike"]
+        dense_spike_macs = sum(r.macs for r in spike_rows)
+        return {
+            "per_denoising_step": {
+                "sops": self.sops,
+                "snn_float_macs": self.snn_float_macs,
+                "ann_macs": self.ann_macs,
+                "energy_snn_uJ": e_snn,
+                "energy_ann_uJ": e_ann,
+                "reduction_pct": 100.0 * (1 - e_snn / e_ann),
+            },
+            "per_action_chunk": {
+                "num_inference_steps": steps,
+                "energy_snn_uJ": steps * e_snn + e_enc,
+                "energy_ann_uJ": steps * e_ann + e_enc,
+                "observation_encoder_uJ": e_enc,
+                "observation_encoder_share_of_snn_pct": 100.0 * e_enc / (steps * e_snn + e_enc),
+                "reduction_pct": 100.0 * (1 - (steps * e_snn + e_enc) / (steps * e_ann + e_enc)),
+            },
+            # MAC-weighted mean input firing rate over the spike-input layers
+            "mean_firing_rate": (
+                sum(r.firing_rate * r.macs for r in spike_rows) / dense_spike_macs if spike_rows else 0.0
+            ),
+        }
+
+    def to_dict(self) -> dict:
+        return {
+            "preset": self.preset,
+            "e_ac_pJ": self.e_ac_pj,
+            "e_mac_pJ": self.e_mac_pj,
+            "snn_timesteps": self.snn_timesteps,
+            "n_samples": self.n_samples,
+            "totals": self.totals(),
+            "snn_layers": [
+                {k: v for k, v in asdict(r).items() if not k.startswith("_")} for r in self.snn_layers
+            ],
+            "ann_layers": [
+                {k: v for k, v in asdict(r).items() if not k.startswith("_")} for r in self.ann_layers
+            ],
+            "thresholds": self.thresholds,
+        }
+
+    def table(self) -> str:
+        lines = [f"{'layer':<46} {'input':<6} {'MACs/pass':>12} {'psi':>7} {'SOPs':>12} {'float MACs':>12}"]
+        for r in self.snn_layers:
+            rate = f"{r.firing_rate:7.3f}" if r.firing_rate is not None else f"{'-':>7}"
+            lines.append(
+                f"{r.name:<46} {r.kind:<6} {r.macs:12.4g} {rate} {r.sops:12.4g} {r.float_macs:12.4g}"
+            )
+        t = self.totals()
+        step, chunk = t["per_denoising_step"], t["per_action_chunk"]
+        lines += [
+            "",
+            f"per denoising step: SOPs {step['sops']:.4g}, SNN float MACs {step['snn_float_macs']:.4g}, "
+            f"ANN MACs {step['ann_macs']:.4g}",
+            f"energy ({self.preset}: E_AC={self.e_ac_pj} pJ, E_MAC={self.e_mac_pj} pJ): "
+            f"SNN {step['energy_snn_uJ']:.4g} uJ vs ANN {step['energy_ann_uJ']:.4g} uJ per step, "
+            f"reduction {step['reduction_pct']:.1f}%",
+            f"per action chunk ({chunk['num_inference_steps']} steps): SNN {chunk['energy_snn_uJ']:.4g} uJ vs "
+            f"ANN {chunk['energy_ann_uJ']:.4g} uJ, reduction {chunk['reduction_pct']:.1f}% "
+            f"(observation encoder {chunk['observation_encoder_share_of_snn_pct']:.1f}% of SNN chunk)",
+            f"MAC-weighted mean input firing rate {t['mean_firing_rate']:.3f} over {self.n_samples} samples",
+        ]
+        return "\n".join(lines)
+
+
+def resolve_energy(preset: str, e_ac_pj: float | None, e_mac_pj: float | None) -> tuple[float, float]:
+    """(E_AC, E_MAC) in pJ: the preset's, each overridden where given; both must be finite and > 0."""
+    if preset not in ENERGY_PRESETS_PJ:
+        raise ValueError(f"unknown energy preset {preset!r}; choose from {sorted(ENERGY_PRESETS_PJ)}")
+    ac, mac = ENERGY_PRESETS_PJ[preset]
+    ac, mac = (ac if e_ac_pj is None else e_ac_pj), (mac if e_mac_pj is None else e_mac_pj)
+    for name, value in (("e_ac_pj", ac), ("e_mac_pj", mac)):
+        if not math.isfinite(value) or value <= 0:
+            raise ValueError(f"`{name}` (pJ per operation) must be a finite number > 0, got {value}.")
+    return ac, mac
+
+
+@torch.no_grad()
+def measure_energy(
+    policy,
+    batches,
+    preset: str = "fp32-45nm",
+    e_ac_pj: float | None = None,
+    e_mac_pj: float | None = None,
+    progress: bool = True,
+) -> EnergyReport:
+    """Generate action chunks for ``batches`` (normalized, as the preprocessor gives them) and count.
+
+    Args:
+        policy: a :class:`~lerobot_sdp.modeling_sdp.SpikingDiffusionPolicy`.
+        batches: iterable of batches with ``observation.*`` of shape (B, n_obs_steps, ...).
+        preset: a key of :data:`ENERGY_PRESETS_PJ`; ``e_ac_pj`` / ``e_mac_pj`` override it.
+    """
+    from tqdm import tqdm
+
+    e_ac, e_mac = resolve_energy(preset, e_ac_pj, e_mac_pj)
+    policy.eval()
+    unet = policy.spiking_unet
+    config = policy.config
+    counter = OperationCounter(
+        unet, snn_timesteps=config.snn_timesteps, spike_layers=spike_input_layers(unet)
+    )
+    encoder = getattr(policy.diffusion, "rgb_encoder", None)
+    encoder_counter = OperationCounter(encoder, spike_layers=set()) if encoder is not None else None
+    batches = list(batches)
+    if not batches:
+        raise ValueError("measure_energy needs at least one batch of observations; got none.")
+    steps = policy.diffusion.num_inference_steps
+    bar = tqdm(total=len(batches) * steps, unit="step", desc="Measuring firing rates", disable=not progress)
+
+    def track(module, args):
+        counter.batch_size = args[0].shape[0]
+        bar.update(1)
+
+    handle = unet.register_forward_pre_hook(track)
+    n_samples = 0
+    try:
+        for batch in batches:
+            policy.reset()
+            policy.predict_action_chunk(batch)
+            n_samples += next(v for k, v in batch.items() if k.startswith("observation.")).shape[0]
+    finally:
+        handle.remove()
+        counter.remove()
+        bar.close()
+    encoder_macs = 0.0
+    if encoder_counter is not None:  # batch_size stays 1, so rows hold whole-call sums
+        encoder_counter.remove()
+        encoder_macs = sum(r.macs for r in encoder_counter.rows.values()) / n_samples
+    return EnergyReport(
+        preset=preset if (e_ac_pj, e_mac_pj) == (None, None) else f"{preset} (overridden)",
+        e_ac_pj=e_ac,
+        e_mac_pj=e_mac,
+        snn_timesteps=config.snn_timesteps,
+        num_inference_steps=steps,
+        n_samples=n_samples,
+        snn_layers=counter.results(),
+        ann_layers=count_ann_twin(config, unet.global_cond_dim),
+        encoder_macs_per_chunk=encoder_macs,
+        thresholds={name: lif.threshold.detach().cpu().tolist() for name, lif in unet.lif_nodes()},
+    )

@@ -1,0 +1,227 @@
+"""Multi-step LIF neuron with learnable channel-wise membrane thresholds (LCMT).
+
+The neuron follows the paper's Sec. III-C, one small named step each:
+
+    charge  u[t] = tau * v[t-1] + x[t]                        (Eq. 4)
+    fire    s[t] = H(u[t] - theta_c)                           (Eq. 5)
+    reset   v[t] = u[t] * (1 - s[t])      (hard reset to 0, the (1 - s[t-1]) factor of Eq. 4)
+
+with v[-1] = 0, so membrane state never outlives one forward call. With ``threshold_stagger``
+the current is x[t] - d_t, fixed offsets that stagger the threshold over the T_S steps
+(:func:`stagger_offsets`; not in the paper).
+
+Gradients (Eq. 6-11):
+
+* the Heaviside step H is replaced in backward by a surrogate derivative dS/dx, x = u - theta
+  (:mod:`lerobot_sdp.spiking.surrogate`; Eq. 7 is one of them);
+* theta_c = m_c / sqrt(1 + m_c^2) (Eq. 9), so theta stays in (-1, 1);
+* dL/dm_c = sum_t dL/ds * dS/dtheta * dtheta/dm (Eq. 11) with
+  dtheta/dm = 1 / ((1 + m^2) sqrt(1 + m^2)) (Eq. 10). Since x = u - theta,
+  ds/dtheta = -dS/dx: autograd keeps the minus sign that Eq. 11 leaves out.
+
+Two implementations of the same maths live here:
+
+* :func:`lif_multistep_reference`: the plain per-step form, one autograd node per
+  charge/fire/reset, with :class:`SurrogateSpike` for H. It is the
+  specification and is what the tests compare against.
+* :class:`FusedLIFFunction`: one autograd node for the whole T_S loop. Forward runs the
+  loop without building a graph; backward runs backpropagation through time by hand.
+  Same gradients (checked by the tests), a fraction of the Python and autograd work.
+"""
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from lerobot_sdp.spiking.surrogate import Surrogate, make_surrogate
+
+
+def threshold_from_m(m: Tensor) -> Tensor:
+    """Eq. 9: theta = m / sqrt(1 + m^2), which maps R onto (-1, 1)."""
+    return m * torch.rsqrt(1 + m * m)
+
+
+def m_from_threshold(theta: float) -> float:
+    """Inverse of Eq. 9, for initialising m so that theta starts at a chosen value."""
+    if not -1.0 < theta < 1.0:
+        raise ValueError(f"an LCMT threshold must lie in (-1, 1), got {theta}")
+    return theta / math.sqrt(1.0 - theta * theta)
+
+
+def _channel_view(theta: Tensor, ndim: int) -> Tensor:
+    """Shape a (C,) threshold to broadcast over (T, N, C, L, ...)."""
+    return theta.view(1, 1, -1, *([1] * (ndim - 3)))
+
+
+def lif_multistep_reference(x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate) -> Tensor:
+    """Plain multi-step LIF: x_seq (T, N, C, ...) float currents -> (T, N, C, ...) spikes."""
+    theta = _channel_view(theta, x_seq.ndim)[0]
+    v = torch.zeros_like(x_seq[0])
+    spikes = []
+    for x in x_seq:
+        u = tau * v + x  # charge
+        s = surrogate.spike(u - theta)  # fire
+        v = u * (1 - s)  # reset
+        spikes.append(s)
+    return torch.stack(spikes)
+
+
+def lif_forward_loop(x_seq: Tensor, theta: Tensor, tau: float, u_seq: Tensor | None = None) -> Tensor:
+    """The T_S loop of charge, fire, reset with three in-place kernels per timestep, no graph.
+
+    ``theta`` broadcasts over one timestep (N, C, L). When ``u_seq`` is given, the membrane
+    potentials are written into it for the backward pass.
+    """
+    s_seq = torch.empty_like(x_seq)
+    v = None
+    for t in range(x_seq.shape[0]):
+        if v is None:
+            u = x_seq[t] if u_seq is None else u_seq[t].copy_(x_seq[t])
+        else:
+            u = torch.add(x_seq[t], v, alpha=tau, out=None if u_seq is None else u_seq[t])  # charge
+        s = torch.ge(u, theta, out=s_seq[t])  # fire
+        if t + 1 < x_seq.shape[0]:
+            v = torch.addcmul(u, u, s, value=-1.0)  # reset: u * (1 - s)
+    return s_seq
+
+
+class FusedLIFFunction(torch.autograd.Function):
+    """The multi-step LIF as a single autograd node, with hand-written BPTT.
+
+    Backward, with v[t] = u[t] (1 - s[t]) and u[t+1] = tau v[t] + x[t+1]:
+
+        dL/dv[t] = tau * dL/du[t+1]
+        dL/ds[t] = grad_out[t] - u[t] * dL/dv[t]          (through the reset, like autograd)
+        dL/du[t] = dL/ds[t] * S'[t] + (1 - s[t]) * dL/dv[t]
+        dL/dx[t] = dL/du[t];  dL/dtheta_c = -sum_{t, n, l} dL/ds[t] * S'[t]
+    """
+
+    @staticmethod
+    def forward(ctx, x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate) -> Tensor:
+        u_seq = torch.empty_like(x_seq)
+        s_seq = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], tau, u_seq)
+        ctx.save_for_backward(u_seq, s_seq, theta)
+        ctx.tau, ctx.surrogate = tau, surrogate
+        return s_seq
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        u_seq, s_seq, theta = ctx.saved_tensors
+        tau = ctx.tau
+        surrogate = ctx.surrogate.derivative(u_seq - _channel_view(theta, u_seq.ndim))
+        not_fired = 1 - s_seq
+        grad_x = torch.empty_like(u_seq)
+        grad_s = torch.empty_like(u_seq)
+        for t in range(u_seq.shape[0] - 1, -1, -1):
+            if t == u_seq.shape[0] - 1:
+                grad_s[t] = grad_out[t]
+                torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
+            else:  # grad_x[t + 1] is dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
+                torch.addcmul(grad_out[t], u_seq[t], grad_x[t + 1], value=-tau, out=grad_s[t])
+                torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
+                grad_x[t].addcmul_(not_fired[t], grad_x[t + 1], value=tau)
+        grad_theta = None
+        if ctx.needs_input_grad[1]:
+            reduce_dims = [d for d in range(u_seq.ndim) if d != 2]
+            grad_theta = -grad_s.mul_(surrogate).sum(dim=reduce_dims)  # grad_s is not needed after this
+        return grad_x, grad_theta, None, None
+
+
+def stagger_offsets(timesteps: int, stagger: float, device=None) -> Tensor:
+    """Per-timestep offsets d_t, evenly spaced over [-stagger / 2, stagger / 2] (zeros for T_S = 1).
+
+    Subtracted from the input current at step t, d_t raises the threshold that a fresh membrane
+    (t = 0, or just reset) meets to theta_c + d_t. Every SDP layer sees the same current at all
+    T_S steps (the encoding block repeats its static input, the FiLM condition is shared), so
+    with one threshold a channel either fires at every step or at none: T_S copies of one bit.
+    Staggered thresholds turn the T_S steps into a thermometer code of that current instead.
+    """
+    if timesteps == 1:
+        return torch.zeros(1, device=device)
+    return stagger * (torch.arange(timesteps, device=device, dtype=torch.float32) / (timesteps - 1) - 0.5)
+
+
+class LIFNode(nn.Module):
+    """Multi-step LIF neuron over (T_S, N, C, L) input currents, giving binary spikes.
+
+    Args:
+        channels: number of channels C; LCMT learns one threshold per channel.
+        tau: membrane decay factor of Eq. 4 (the paper's tau; 0.25 by default).
+        threshold_mode: ``"lcmt"`` learns theta_c = m_c / sqrt(1 + m_c^2) per channel
+            (Eq. 9-11); ``"fixed"`` uses the constant ``threshold_init + threshold_offset``
+            for every channel (the threshold ablation of Table II, inside SDP; not the SDDPM network).
+        threshold_init: initial (lcmt) or constant (fixed) threshold.
+        threshold_offset: added to the fixed threshold (Table II's +/-0.001 ... 0.003).
+        surrogate: the surrogate derivative of H (a :class:`Surrogate`, or a name in
+            :data:`SURROGATES` with its default width).
+        fused: use :class:`FusedLIFFunction` (default) rather than the plain reference loop.
+        threshold_stagger: spread of the per-timestep offsets of :func:`stagger_offsets`
+            (0: the paper's neuron, one threshold at every step).
+    """
+
+    def __init__(
+        self,
+        channels: int,
+        tau: float = 0.25,
+        threshold_mode: str = "lcmt",
+        threshold_init: float = 0.5,
+        threshold_offset: float = 0.0,
+        surrogate: Surrogate | str = "atan",
+        fused: bool = True,
+        threshold_stagger: float = 0.0,
+    ):
+        super().__init__()
+        if threshold_mode not in ("lcmt", "fixed"):
+            raise ValueError(f"threshold_mode must be 'lcmt' or 'fixed', got {threshold_mode!r}")
+        self.channels = channels
+        self.tau = float(tau)
+        self.threshold_mode = threshold_mode
+        self.surrogate = make_surrogate(surrogate) if isinstance(surrogate, str) else surrogate
+        self.fused = fused
+        if threshold_stagger < 0:
+            raise ValueError(f"threshold_stagger must be >= 0, got {threshold_stagger}")
+        self.threshold_stagger = float(threshold_stagger)
+        self.firing_rate: Tensor | None = None  # mean spike rate of the last training forward
+        if threshold_mode == "lcmt":
+            self.m = nn.Parameter(torch.full((channels,), m_from_threshold(threshold_init)))
+        else:
+            self.register_buffer(
+                "fixed_threshold", torch.full((channels,), float(threshold_init + threshold_offset))
+            )
+
+    @property
+    def threshold(self) -> Tensor:
+        """Per-channel threshold theta_c, shape (C,)."""
+        if self.threshold_mode == "lcmt":
+            return threshold_from_m(self.m)
+        return self.fixed_threshold
+
+    def forward(self, x_seq: Tensor) -> Tensor:
+        if x_seq.shape[2] != self.channels:
+            raise ValueError(
+                f"LIFNode expects {self.channels} channels on dim 2, got shape {tuple(x_seq.shape)}"
+            )
+        # Membrane potential and threshold in fp32 whatever the input dtype (AMP gives bf16 or
+        # fp16 currents): bf16 has 8 significant bits, so a threshold of 0.499 would become
+        # 0.498 and tau * v would lose the charge it carries over. Spikes are exact in any
+        # dtype, so they go back out in the input's.
+        out_dtype = x_seq.dtype
+        x_seq = x_seq.float()
+        theta = self.threshold.float()
+        if self.threshold_stagger:
+            offsets = stagger_offsets(x_seq.shape[0], self.threshold_stagger, x_seq.device)
+            x_seq = x_seq - offsets.view(-1, *([1] * (x_seq.ndim - 1)))
+        if not self.fused:
+            spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate)
+        elif torch.is_grad_enabled() and (x_seq.requires_grad or theta.requires_grad):
+            spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate)
+        else:  # inference: no graph, no stored potentials
+            spikes = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], self.tau)
+        if self.training:  # for the training log; inference skips the extra reduction
+            self.firing_rate = spikes.detach().mean()
+        return spikes.to(out_dtype)
+
+    def extra_repr(self) -> str:
+        stagger = f", threshold_stagger={self.threshold_stagger}" if self.threshold_stagger else ""
+        return f"{self.channels}, tau={self.tau}, threshold_mode={self.threshold_mode!r}, surrogate={self.surrogate}{stagger}"
