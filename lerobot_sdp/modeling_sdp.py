@@ -215,9 +215,15 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 f"weights in {model_file} do not fit the configured SDP architecture: {e}"
             ) from e
         if missing or unexpected:
+            hint = ""
+            if any(".cond_encoder." in key for key in unexpected):  # LeRobot's DiffusionConditionalUnet1d
+                hint = (
+                    "\n  The unexpected keys are the layers of LeRobot's Diffusion U-Net: this looks like a "
+                    "`diffusion` checkpoint whose config.json says `sdp`; load it with LeRobot's DiffusionPolicy."
+                )
             raise ValueError(
                 f"weights in {model_file} do not fit the configured SDP architecture.\n"
                 f"  missing keys ({len(missing)}): {sorted(missing)[:20]}\n"
-                f"  unexpected keys ({len(unexpected)}): {sorted(unexpected)[:20]}"
+                f"  unexpected keys ({len(unexpected)}): {sorted(unexpected)[:20]}{hint}"
             )
         return model

@@ -152,6 +152,32 @@ def test_dataset_statistics_that_would_leave_a_feature_unscaled_are_refused():
     assert post(torch.zeros(1, 2))[0, 0].item() == pytest.approx(0.0, abs=1e-6)
 
 
+def test_the_preprocessor_names_an_observation_of_the_wrong_width_also_after_loading(tmp_path):
+    """LeRobot always runs the preprocessor first; its normalizer would fail on a bare broadcast."""
+    cfg = small_config()
+    stats = {
+        k: {"min": torch.zeros(ft.shape), "max": torch.ones(ft.shape) * 512}
+        for k, ft in {**PUSHT_FEATURES, **ACTION_FEATURES}.items()
+    }
+    wrong = {"observation.environment_state": torch.zeros(16), "observation.state": torch.zeros(3)}
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    with pytest.raises(
+        ValueError,
+        match=r"observation `observation.state` has shape \(1, 3\); the policy's input is \(batch, \.\.\., 2\)",
+    ):
+        pre(wrong)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    loaded, _ = make_pre_post_processors(cfg, pretrained_path=str(tmp_path))
+    with pytest.raises(ValueError, match=r"observation `observation.state` has shape \(1, 3\)"):
+        loaded(wrong)
+    with pytest.raises(KeyError, match=r"observation `observation.environment_state` is missing"):
+        loaded({"observation.state": torch.zeros(2)})
+    bad_shape = {**stats, "observation.state": {"min": torch.zeros(3), "max": torch.ones(3)}}
+    with pytest.raises(ValueError, match=r"`min` of `observation.state` has shape \(3,\).*\(2,\)"):
+        make_pre_post_processors(cfg, dataset_stats=bad_shape)
+
+
 def test_training_forward_logs_spiking_diagnostics():
     policy = _policy()
     policy.train()
@@ -539,6 +565,29 @@ def test_observation_of_wrong_shape_dtype_or_missing_is_named(key, value, error,
     with pytest.raises(error, match=match):
         policy.select_action(obs)
     assert len(policy._queues["action"]) == 0  # nothing was queued
+
+
+def test_a_diffusion_checkpoint_relabelled_sdp_is_told_so(tmp_path):
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    ann = DiffusionConfig(
+        input_features=dict(PUSHT_FEATURES),
+        output_features=dict(ACTION_FEATURES),
+        device="cpu",
+        down_dims=(32, 64, 128),
+        diffusion_step_embed_dim=32,
+        horizon=16,
+        n_action_steps=8,
+        pretrained_backbone_weights=None,
+    )
+    DiffusionPolicy(ann).save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps({**config, "type": "sdp"}))
+    with pytest.raises(
+        ValueError, match=r"do not fit(.|\n)*looks like a `diffusion` checkpoint whose config.json says `sdp`"
+    ):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path)
 
 
 def test_a_checkpoint_path_that_does_not_exist_is_named(tmp_path):
