@@ -1,6 +1,7 @@
 """Configuration of the Spiking Diffusion Policy (SDP), registered with LeRobot as ``"sdp"``."""
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -79,6 +80,12 @@ class SpikingDiffusionConfig(DiffusionConfig):
             are close to a linear function of the observed state, which the spike code carries
             to the output only coarsely. Float MACs per denoiser call: condition size x horizon x
             action size. Not in the paper.
+        spike_rate_weight: weight w of a spike budget added to the training loss,
+            w * max(0, r - spike_rate_target), where r is the mean over LIF layers of their
+            firing rate in the training forward (differentiable through the surrogate). Fewer
+            spikes are fewer accumulates (Eq. 14), so this trades accuracy for energy; 0 (the
+            default) adds nothing. Logged as ``spike_penalty``. Not in the paper.
+        spike_rate_target: the rate in [0, 1] below which the budget costs nothing.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -116,6 +123,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
     threshold_stagger: float = 0.5
     norm_over_time: bool = True
     condition_skip: bool = True
+    spike_rate_weight: float = 0.0
+    spike_rate_target: float = 0.0
 
     def __post_init__(self):
         try:
@@ -160,6 +169,14 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`surrogate_alpha` must be > 0 or None, got {self.surrogate_alpha}.")
         if not self.threshold_stagger >= 0.0:
             raise ValueError(f"`threshold_stagger` must be >= 0, got {self.threshold_stagger}.")
+        if not (math.isfinite(self.spike_rate_weight) and self.spike_rate_weight >= 0.0):
+            raise ValueError(
+                f"`spike_rate_weight` must be a finite number >= 0, got {self.spike_rate_weight}."
+            )
+        if not 0.0 <= self.spike_rate_target <= 1.0:
+            raise ValueError(
+                f"`spike_rate_target` must lie in [0, 1] (a firing rate), got {self.spike_rate_target}."
+            )
         if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
         for dim in self.down_dims:

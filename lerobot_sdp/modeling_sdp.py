@@ -5,7 +5,8 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
 
 * ``diffusion.unet`` is a :class:`~lerobot_sdp.spiking_unet.SpikingConditionalUnet1d`;
 * ``forward`` also returns spiking diagnostics (mean firing rate; the range and the
-  per-layer spread of the LIF thresholds), which ``lerobot-train`` logs next to the loss;
+  per-layer spread of the LIF thresholds), which ``lerobot-train`` logs next to the loss, and
+  adds the spike budget (``spike_rate_weight``) to the loss;
 * ``get_optim_params`` puts the LCMT parameters in their own optimizer group
   (``threshold_lr``, no weight decay);
 * observations that are missing, of the wrong shape or dtype, or hold NaN or inf, and
@@ -93,7 +94,13 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             torch.set_flush_denormal(True)
         self._check_observation(batch, history=True, training=True)
         loss, _ = super().forward(batch)
-        return loss, self.spiking_diagnostics()
+        diagnostics = self.spiking_diagnostics()
+        if self.config.spike_rate_weight > 0 and self.training:
+            rate = torch.stack([lif.firing_rate for _, lif in self.spiking_unet.lif_nodes()]).mean()
+            penalty = self.config.spike_rate_weight * torch.relu(rate - self.config.spike_rate_target)
+            loss = loss + penalty
+            diagnostics["spike_penalty"] = penalty.item()
+        return loss, diagnostics
 
     @torch.no_grad()
     def spiking_diagnostics(self) -> dict[str, float]:
@@ -108,7 +115,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         thresholds = torch.cat(per_layer)
         layer_std = torch.stack([t.std(unbiased=False) for t in per_layer])
         stats = [thresholds.min(), thresholds.mean(), thresholds.max(), layer_std.mean(), layer_std.max()]
-        rates = [lif.firing_rate for lif in lifs if lif.firing_rate is not None]
+        rates = [lif.firing_rate.detach() for lif in lifs if lif.firing_rate is not None]
         if rates:
             stats.append(torch.stack(rates).mean())
         values = torch.stack(stats).tolist()  # one device sync for all of them

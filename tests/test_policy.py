@@ -666,3 +666,44 @@ def test_the_default_sdp_staggers_its_thresholds_normalizes_over_time_and_skips_
     ).spiking_unet
     assert paper.decoder.condition_skip is None
     assert {lif.threshold_stagger for _, lif in paper.lif_nodes()} == {0.0}
+
+
+def test_the_spike_budget_adds_its_penalty_to_the_loss_and_lowers_the_firing_rate():
+    def train(weight, target=0.0, steps=20):
+        torch.manual_seed(0)
+        policy = _policy(spike_rate_weight=weight, spike_rate_target=target)
+        policy.train()
+        optimizer = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
+        info = {}
+        for step in range(steps):
+            torch.manual_seed(step)
+            loss, info = policy.forward(pusht_batch(seed=step))
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        return policy, info
+
+    policy, _ = train(0.0, steps=0)
+    torch.manual_seed(5)
+    loss_plain, info_plain = policy.forward(pusht_batch())
+    assert "spike_penalty" not in info_plain
+    for weight, target in ((0.5, 0.0), (0.5, 0.1), (0.5, 0.99)):
+        policy.config.spike_rate_weight, policy.config.spike_rate_target = weight, target
+        torch.manual_seed(5)
+        loss, info = policy.forward(pusht_batch())
+        expected = weight * max(0.0, info["firing_rate"] - target)
+        assert info["spike_penalty"] == pytest.approx(expected, rel=1e-5)
+        assert loss.item() == pytest.approx(loss_plain.item() + expected, rel=1e-5)
+
+    _, info_free = train(0.0)
+    _, info_budget = train(2.0)
+    assert info_budget["firing_rate"] < 0.8 * info_free["firing_rate"], (info_budget, info_free)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("spike_rate_weight", -0.1), ("spike_rate_weight", float("inf")), ("spike_rate_target", 1.5)],
+)
+def test_spike_budget_fields_are_checked(field, value):
+    with pytest.raises(ValueError, match=f"`{field}`"):
+        small_config(**{field: value})

@@ -182,7 +182,7 @@ class LIFNode(nn.Module):
         if threshold_stagger < 0:
             raise ValueError(f"threshold_stagger must be >= 0, got {threshold_stagger}")
         self.threshold_stagger = float(threshold_stagger)
-        self.firing_rate: Tensor | None = None  # mean spike rate of the last training forward
+        self.firing_rate: Tensor | None = None  # mean spike rate of the last training forward, with its graph
         if threshold_mode == "lcmt":
             self.m = nn.Parameter(torch.full((channels,), m_from_threshold(threshold_init)))
         else:
@@ -218,8 +218,8 @@ class LIFNode(nn.Module):
             spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate)
         else:  # inference: no graph, no stored potentials
             spikes = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], self.tau)
-        if self.training:  # for the training log; inference skips the extra reduction
-            self.firing_rate = spikes.detach().mean()
+        if self.training:  # for the training log and the spike budget; inference skips it
+            self.firing_rate = spikes.mean()  # differentiable through the surrogate
         return spikes.to(out_dtype)
 
     def extra_repr(self) -> str:
