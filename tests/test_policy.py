@@ -356,22 +356,26 @@ def test_from_hub_repo_id_through_offline_cache(tmp_path, monkeypatch):
     assert cfg.type == "sdp"
 
 
-def test_checkpoint_of_other_type_is_refused(tmp_path):
+def _save_ann_checkpoint(folder):
+    """A LeRobot `diffusion` checkpoint with the Push-T features of these tests."""
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
-    ann = DiffusionPolicy(
-        DiffusionConfig(
-            input_features=dict(PUSHT_FEATURES),
-            output_features=dict(ACTION_FEATURES),
-            device="cpu",
-            down_dims=(32, 64, 128),
-            horizon=16,
-            n_action_steps=8,
-            pretrained_backbone_weights=None,
-        )
+    config = DiffusionConfig(
+        input_features=dict(PUSHT_FEATURES),
+        output_features=dict(ACTION_FEATURES),
+        device="cpu",
+        down_dims=(32, 64, 128),
+        diffusion_step_embed_dim=32,
+        horizon=16,
+        n_action_steps=8,
+        pretrained_backbone_weights=None,
     )
-    ann.save_pretrained(tmp_path)
+    DiffusionPolicy(config).save_pretrained(folder)
+
+
+def test_checkpoint_of_other_type_is_refused(tmp_path):
+    _save_ann_checkpoint(tmp_path)
     with pytest.raises(ValueError, match="type 'sdp'.*'diffusion'"):
         SpikingDiffusionPolicy.from_pretrained(tmp_path)
 
@@ -568,20 +572,7 @@ def test_observation_of_wrong_shape_dtype_or_missing_is_named(key, value, error,
 
 
 def test_a_diffusion_checkpoint_relabelled_sdp_is_told_so(tmp_path):
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-
-    ann = DiffusionConfig(
-        input_features=dict(PUSHT_FEATURES),
-        output_features=dict(ACTION_FEATURES),
-        device="cpu",
-        down_dims=(32, 64, 128),
-        diffusion_step_embed_dim=32,
-        horizon=16,
-        n_action_steps=8,
-        pretrained_backbone_weights=None,
-    )
-    DiffusionPolicy(ann).save_pretrained(tmp_path)
+    _save_ann_checkpoint(tmp_path)
     config = json.loads((tmp_path / "config.json").read_text())
     (tmp_path / "config.json").write_text(json.dumps({**config, "type": "sdp"}))
     with pytest.raises(
