@@ -93,15 +93,18 @@ def make_config(kind: str, features: dict, args, overrides: dict):
         scheduler_warmup_steps=args.warmup,
         pretrained_backbone_weights=None,
     )
-    if (
-        kind == "ann"
-    ):  # configs/diffusion_pusht_keypoints.json: SDP's normalization (ENV included), sample, lr 1e-3
+    if "down_dims" in overrides:  # a variant's own width
+        overrides = {**overrides, "down_dims": tuple(overrides["down_dims"])}
+    if kind == "ann":
+        # configs/diffusion_pusht_keypoints.json: SDP's normalization (ENV included), sample, lr 1e-3
         mapping = dict.fromkeys(("STATE", "ENV", "ACTION"), NormalizationMode.MIN_MAX)
-        ann = dict(prediction_type="sample", optimizer_lr=1e-3, **overrides)
-        return DiffusionConfig(
-            **common, normalization_mapping={"VISUAL": NormalizationMode.MEAN_STD, **mapping}, **ann
+        ann = dict(
+            normalization_mapping={"VISUAL": NormalizationMode.MEAN_STD, **mapping},
+            prediction_type="sample",
+            optimizer_lr=1e-3,
         )
-    return SpikingDiffusionConfig(**common, **overrides)
+        return DiffusionConfig(**{**common, **ann, **overrides})
+    return SpikingDiffusionConfig(**{**common, **overrides})
 
 
 def load_split(meta: LeRobotDatasetMetadata, config, episodes: list[int]) -> dict[str, torch.Tensor]:
@@ -126,8 +129,13 @@ def load_split(meta: LeRobotDatasetMetadata, config, episodes: list[int]) -> dic
 DATA = {}  # filled before the worker processes fork, so they share it instead of receiving copies
 
 
-def run_variant(name: str, spec: str | None = None, init=None) -> dict:
-    """Train the variant ``spec`` (default: ``name``) and score it; ``init(policy)`` runs after it is built."""
+def run_variant(name: str, spec: str | None = None, init=None, extra=None) -> dict:
+    """Train the variant ``spec`` (default: ``name``) and score it.
+
+    ``init(policy)`` runs after it is built; ``extra(policy, config, held_out)`` after it is scored,
+    and its dict joins the result. With ``--save`` the trained policy is saved (``save_pretrained``)
+    to ``<output>/<tag>/<name with spaces as _>``, a checkpoint LeRobot loads (weights and config).
+    """
     kind, overrides = parse_variant(spec or name)
     args, features, train, held_out = DATA["args"], DATA["features"], DATA["train"], DATA["held_out"]
     torch.set_num_threads(1)
@@ -182,6 +190,10 @@ def run_variant(name: str, spec: str | None = None, init=None) -> dict:
     if ema is not None:  # the averaged weights, scored the same way
         ema.copy_to(policy.parameters())
         result.update({f"ema_{k}": v for k, v in score(policy, config, held_out, args).items()})
+    if extra is not None:
+        result.update(extra(policy, config, held_out))
+    if args.save:
+        policy.save_pretrained(args.output / args.tag / name.replace(" ", "_"))
     print(
         f"{name:<26} held-out loss {result['held_out_loss']:.4f}  action MSE {result['action_mse']:.4f}  "
         f"train {train_s:.0f} s  zero-grad tensors {len(zero_grad_tensors)}"
@@ -270,6 +282,7 @@ def main(
         help="also score an EMA of the weights with this warmup power (Chi et al.: 0.75); 0: none",
     )
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--save", action="store_true", help="save each trained policy (see run_variant)")
     parser.add_argument(
         "--variants",
         nargs="+",

@@ -86,6 +86,14 @@ class SpikingDiffusionConfig(DiffusionConfig):
             spikes are fewer accumulates (Eq. 14), so this trades accuracy for energy; 0 (the
             default) adds nothing. Logged as ``spike_penalty``. Not in the paper.
         spike_rate_target: the rate in [0, 1] below which the budget costs nothing.
+        teacher_path: a LeRobot ``diffusion`` checkpoint (folder or Hub repo id) trained on the same
+            data with the same features, horizon, noise schedule, prediction type and
+            normalization. Each training step adds ``teacher_weight`` x the MSE between SDP's
+            denoiser output and the frozen teacher's at the same noisy chunk, timestep and
+            observation (:mod:`lerobot_sdp.teacher`). Loaded at the first training step only,
+            never saved in the SDP checkpoint; logged as ``teacher_loss``. None: no teacher.
+            Not in the paper.
+        teacher_weight: weight of the teacher's term (> 0).
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -125,6 +133,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
     condition_skip: bool = True
     spike_rate_weight: float = 0.0
     spike_rate_target: float = 0.0
+    teacher_path: str | None = None
+    teacher_weight: float = 1.0
 
     def __post_init__(self):
         try:
@@ -177,6 +187,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(
                 f"`spike_rate_target` must lie in [0, 1] (a firing rate), got {self.spike_rate_target}."
             )
+        if not (math.isfinite(self.teacher_weight) and self.teacher_weight > 0.0):
+            raise ValueError(f"`teacher_weight` must be a finite number > 0, got {self.teacher_weight}.")
         if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
         for dim in self.down_dims:

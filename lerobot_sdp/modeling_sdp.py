@@ -6,7 +6,8 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
 * ``diffusion.unet`` is a :class:`~lerobot_sdp.spiking_unet.SpikingConditionalUnet1d`;
 * ``forward`` also returns spiking diagnostics (mean firing rate; the range and the
   per-layer spread of the LIF thresholds), which ``lerobot-train`` logs next to the loss, and
-  adds the spike budget (``spike_rate_weight``) to the loss;
+  adds the spike budget (``spike_rate_weight``) and the ANN teacher's term
+  (``teacher_path``, :mod:`lerobot_sdp.teacher`) to the loss;
 * ``get_optim_params`` puts the LCMT parameters in their own optimizer group
   (``threshold_lr``, no weight decay);
 * observations that are missing, of the wrong shape or dtype, or hold NaN or inf, and
@@ -18,18 +19,23 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
 """
 
 import json
+from pathlib import Path
 
 import torch
+from huggingface_hub import ModelCard
 from huggingface_hub.errors import HFValidationError
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-from lerobot.utils.constants import ACTION
+from lerobot.policies.utils import populate_queues
+from lerobot.utils.constants import ACTION, OBS_IMAGES
 from lerobot.utils.device_utils import resolve_safetensors_device
 from safetensors import SafetensorError
 from safetensors.torch import load_model as load_model_as_safetensor
 from torch import Tensor
 
 from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
+from lerobot_sdp.model_card import make_model_card
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
+from lerobot_sdp.teacher import load_teacher
 
 
 class SpikingDiffusionPolicy(DiffusionPolicy):
@@ -93,14 +99,47 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         if self.diffusion.unet.decoder.conv.weight.device.type == "cpu":
             torch.set_flush_denormal(True)
         self._check_observation(batch, history=True, training=True)
-        loss, _ = super().forward(batch)
+        distill = self.training and self.config.teacher_path is not None
+        if distill:
+            captured = {}
+            handle = self.diffusion.unet.register_forward_hook(
+                lambda m, args, kwargs, out: captured.update(args=args, kwargs=kwargs, out=out),
+                with_kwargs=True,
+            )
+            try:
+                loss, _ = super().forward(batch)
+            finally:
+                handle.remove()
+        else:
+            loss, _ = super().forward(batch)
         diagnostics = self.spiking_diagnostics()
+        if distill:
+            teacher_loss = self._teacher_loss(batch, **captured)
+            loss = loss + self.config.teacher_weight * teacher_loss
+            diagnostics["teacher_loss"] = teacher_loss.item()
         if self.config.spike_rate_weight > 0 and self.training:
             rate = torch.stack([lif.firing_rate for _, lif in self.spiking_unet.lif_nodes()]).mean()
             penalty = self.config.spike_rate_weight * torch.relu(rate - self.config.spike_rate_target)
             loss = loss + penalty
             diagnostics["spike_penalty"] = penalty.item()
         return loss, diagnostics
+
+    def _teacher_loss(self, batch: dict[str, Tensor], args: tuple, kwargs: dict, out: Tensor) -> Tensor:
+        """MSE between the student's denoiser output ``out`` and the teacher's at the same noisy
+        chunk and timestep (``args``) and the same observation, over every horizon step."""
+        device = out.device
+        teacher = self.__dict__.get("_teacher")  # not a submodule: not saved, moved or optimized
+        if teacher is None:
+            teacher = self.__dict__["_teacher"] = load_teacher(self.config, device)
+        elif next(teacher.parameters()).device != device:
+            teacher.to(device)
+        with torch.no_grad():
+            batch = dict(batch)
+            if self.config.image_features:  # as DiffusionPolicy.forward stacks them for compute_loss
+                batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
+            cond = teacher.diffusion._prepare_global_conditioning(batch)
+            target = teacher.diffusion.unet(*args, global_cond=cond)
+        return torch.nn.functional.mse_loss(out, target)
 
     @torch.no_grad()
     def spiking_diagnostics(self) -> dict[str, float]:
@@ -136,6 +175,25 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 "Check the checkpoint weights and the normalization statistics."
             )
         return actions
+
+    @torch.no_grad()
+    def predict_action_chunk_online(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """The chunk for one new observation per env, its history taken from the queues.
+
+        ``batch`` holds one observation per env, (batch, *shape), as ``select_action`` takes it; it
+        joins the history queues (the first fills them, as in ``select_action``) and the chunk of
+        ``n_action_steps`` actions from the current step is returned, shape (batch,
+        n_action_steps, action dim). The action queue is left alone: a caller that runs the chunk
+        itself, such as LeRobot's async policy server, needs no ``select_action``. ``reset()``
+        starts a new history.
+        """
+        self._check_observation(batch, history=False)
+        self._check_batch_size(batch)
+        batch = {k: v for k, v in batch.items() if k != ACTION}
+        if self.config.image_features:
+            batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
+        self._queues = populate_queues(self._queues, batch)
+        return self.predict_action_chunk(batch, noise=noise)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -197,7 +255,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         """LeRobot's loader, with errors that name the checkpoint: a path that is neither a folder
         nor a Hub repo id, and a damaged ``config.json``."""
         try:
-            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+            policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
         except HFValidationError as e:
             raise FileNotFoundError(
                 f"no SDP checkpoint at {pretrained_name_or_path}: it is not a local folder, nor a Hub repo id "
@@ -208,6 +266,30 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 f"the config.json of {pretrained_name_or_path} is not valid JSON ({e}); the checkpoint is "
                 "damaged: save or download it again."
             ) from e
+        if Path(pretrained_name_or_path).is_dir():  # where generate_model_card looks for energy.json
+            policy.checkpoint_folder = Path(pretrained_name_or_path)
+        return policy
+
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg=None,
+        dataset_meta=None,
+    ) -> ModelCard:
+        """LeRobot's card plus what SDP needs (:mod:`lerobot_sdp.model_card`); ``push_model_to_hub``
+        writes it as the repo's README.md."""
+        return make_model_card(
+            self.config,
+            dataset_repo_id,
+            license,
+            tags,
+            cfg=cfg,
+            dataset_meta=dataset_meta,
+            checkpoint_folder=getattr(self, "checkpoint_folder", None),
+        )
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):

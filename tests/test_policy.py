@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
 from safetensors.torch import load_file, save_file
 
@@ -356,12 +357,12 @@ def test_from_hub_repo_id_through_offline_cache(tmp_path, monkeypatch):
     assert cfg.type == "sdp"
 
 
-def _save_ann_checkpoint(folder):
+def _save_ann_checkpoint(folder, **overrides):
     """A LeRobot `diffusion` checkpoint with the Push-T features of these tests."""
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
-    config = DiffusionConfig(
+    kwargs = dict(
         input_features=dict(PUSHT_FEATURES),
         output_features=dict(ACTION_FEATURES),
         device="cpu",
@@ -371,7 +372,17 @@ def _save_ann_checkpoint(folder):
         n_action_steps=8,
         pretrained_backbone_weights=None,
     )
-    DiffusionPolicy(config).save_pretrained(folder)
+    kwargs.update(overrides)
+    torch.manual_seed(1)
+    DiffusionPolicy(DiffusionConfig(**kwargs)).save_pretrained(folder)
+
+
+def _save_teacher(folder, **overrides):
+    """An ANN that fits ``small_config()``: sample prediction and SDP's normalization (ENV too)."""
+    kwargs = dict(
+        prediction_type="sample", normalization_mapping=dict(SpikingDiffusionConfig().normalization_mapping)
+    )
+    _save_ann_checkpoint(folder, **{**kwargs, **overrides})
 
 
 def test_checkpoint_of_other_type_is_refused(tmp_path):
@@ -698,3 +709,90 @@ def test_the_spike_budget_adds_its_penalty_to_the_loss_and_lowers_the_firing_rat
 def test_spike_budget_fields_are_checked(field, value):
     with pytest.raises(ValueError, match=f"`{field}`"):
         small_config(**{field: value})
+
+
+def test_the_teacher_term_is_added_to_the_loss_and_pulls_sdp_toward_the_teacher(tmp_path):
+    _save_teacher(tmp_path / "teacher")
+    policy = _policy(teacher_path=str(tmp_path / "teacher"), teacher_weight=0.5)
+    policy.train()
+    torch.manual_seed(5)
+    loss, info = policy.forward(pusht_batch())
+    policy.config.teacher_path = None
+    torch.manual_seed(5)
+    loss_plain, info_plain = policy.forward(pusht_batch())
+    assert "teacher_loss" not in info_plain and info["teacher_loss"] > 0
+    assert loss.item() == pytest.approx(loss_plain.item() + 0.5 * info["teacher_loss"], rel=1e-5)
+
+    # trained on the teacher's term alone (a huge weight), SDP's output moves toward the teacher's
+    policy.config.teacher_path, policy.config.teacher_weight = str(tmp_path / "teacher"), 100.0
+    optimizer = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
+    losses = []
+    for step in range(30):
+        torch.manual_seed(step % 3)
+        loss, info = policy.forward(pusht_batch(seed=step % 3))
+        losses.append(info["teacher_loss"])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_the_teacher_is_not_saved_trained_or_needed_to_evaluate(tmp_path):
+    _save_teacher(tmp_path / "teacher")
+    plain_keys = set(_policy().state_dict())
+    policy = _policy(teacher_path=str(tmp_path / "teacher"))
+    policy.train()
+    n_params = sum(p.numel() for g in policy.get_optim_params() for p in g["params"])
+    policy.forward(pusht_batch())[0].backward()
+    assert set(policy.state_dict()) == plain_keys
+    assert sum(p.numel() for g in policy.get_optim_params() for p in g["params"]) == n_params
+    teacher = policy.__dict__["_teacher"]
+    assert not teacher.training and all(p.grad is None for p in teacher.parameters())
+    policy.save_pretrained(tmp_path / "student")
+    (tmp_path / "teacher" / "model.safetensors").unlink()  # gone: evaluation must not need it
+    loaded = SpikingDiffusionPolicy.from_pretrained(tmp_path / "student")
+    assert loaded.config.teacher_path == str(tmp_path / "teacher")
+    assert torch.isfinite(_chunk(loaded)).all()
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (dict(prediction_type="epsilon"), "prediction_type: teacher 'epsilon', SDP 'sample'"),
+        (dict(horizon=32, n_action_steps=8), "horizon: teacher 32, SDP 16"),
+        (dict(beta_schedule="linear"), "beta_schedule"),
+        (
+            dict(
+                input_features={**PUSHT_FEATURES, "observation.state": PolicyFeature(FeatureType.STATE, (3,))}
+            ),
+            "input_features",
+        ),
+        (dict(normalization_mapping={}), "normalization_mapping\\['ENV'\\]"),
+    ],
+)
+def test_a_teacher_that_does_not_fit_is_refused_naming_what_differs(tmp_path, overrides, match):
+    if "normalization_mapping" in overrides:
+        _save_ann_checkpoint(tmp_path, prediction_type="sample")  # LeRobot's mapping: no ENV
+    else:
+        _save_teacher(tmp_path, **overrides)
+    policy = _policy(teacher_path=str(tmp_path))
+    policy.train()
+    with pytest.raises(ValueError, match=match):
+        policy.forward(pusht_batch())
+
+
+def test_a_teacher_that_is_not_an_ann_or_not_there_is_named(tmp_path):
+    _policy().save_pretrained(tmp_path / "sdp")
+    policy = _policy(teacher_path=str(tmp_path / "sdp"))
+    policy.train()
+    with pytest.raises(ValueError, match="`teacher_path`.*'sdp' policy.*LeRobot `diffusion`"):
+        policy.forward(pusht_batch())
+    policy.config.teacher_path = str(tmp_path / "nothing")
+    with pytest.raises(FileNotFoundError, match="`teacher_path`.*nothing"):
+        policy.forward(pusht_batch())
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan")])
+def test_teacher_weight_is_checked(value):
+    with pytest.raises(ValueError, match="`teacher_weight`"):
+        small_config(teacher_weight=value)

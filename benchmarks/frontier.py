@@ -1,0 +1,204 @@
+"""The accuracy-energy frontier: SDP and the ANN at several sizes, scored at equal energy.
+
+    python -m benchmarks.frontier --dataset.root ~/data/pusht_keypoints --steps 400 --seed 1000 \\
+        --tag frontier_s1000
+    python -m benchmarks.frontier plot outputs/frontier/frontier_s*.json --output frontier.png
+
+Every variant trains and is scored in ``benchmarks.ablation``'s in-memory harness (same data
+split, batches, optimizer and held-out generated-action MSE; the same flags). Each result also
+gets its denoiser's operations per denoising step, and their energy per action chunk of
+``CHUNK_STEPS`` denoising steps (DDIM-10, the sampler of the Results) priced with the fp32 and
+the int8 45 nm presets (``lerobot_sdp.energy``):
+
+* SDP: synaptic operations (accumulates, at the firing rates measured over generated DDPM chunks
+  for ``ENERGY_SAMPLES`` held-out frames) x E_AC + its float MACs x E_MAC;
+* the ANN: the MACs of its U-Net x E_MAC, the same hooks counting them.
+
+``plot`` draws held-out action MSE against energy per chunk (log axis), one panel per pricing,
+one colour per family with its Pareto frontier; variants run with several seeds show their mean
+and their range.
+"""
+
+import json
+import re
+import sys
+from pathlib import Path
+
+import torch
+
+from benchmarks import ablation
+from lerobot_sdp import SpikingDiffusionPolicy
+from lerobot_sdp.energy import ENERGY_PRESETS_PJ, measure_energy
+from lerobot_sdp.energy.counting import count_ann_twin
+
+PRICING = ("fp32-45nm", "int8-45nm")
+CHUNK_STEPS = 10
+ENERGY_SAMPLES = 32
+
+DEFAULT_VARIANTS = [
+    "ann down_dims=[16,32,64]",
+    "ann down_dims=[32,64,128]",
+    "ann down_dims=[64,128,256]",
+    "sdp",
+    "sdp snn_timesteps=2",
+    "sdp down_dims=[32,64,128]",
+    "sdp spike_rate_weight=0.5",
+    "sdp spike_rate_weight=2.0",
+]
+
+
+def denoiser_energy(policy, config, held_out: dict) -> dict:
+    """Operations per denoising step of one sample, and energy per chunk (uJ) at each pricing."""
+    if isinstance(policy, SpikingDiffusionPolicy):
+        obs = {k: v[:ENERGY_SAMPLES] for k, v in held_out.items() if k.startswith("observation.")}
+        torch.manual_seed(0)
+        report = measure_energy(policy, [obs], progress=False)
+        sops, macs, rate = report.sops, report.snn_float_macs, report.totals()["mean_firing_rate"]
+    else:
+        unet = policy.diffusion.unet
+        cond_dim = unet.down_modules[0][0].cond_encoder[-1].in_features - config.diffusion_step_embed_dim
+        sops, macs, rate = 0.0, sum(r.macs for r in count_ann_twin(config, cond_dim)), None
+    energy = {
+        preset: CHUNK_STEPS
+        * (ENERGY_PRESETS_PJ[preset][0] * sops + ENERGY_PRESETS_PJ[preset][1] * macs)
+        * 1e-6
+        for preset in PRICING
+    }
+    return {
+        "sops_per_step": sops,
+        "float_macs_per_step": macs,
+        "mean_firing_rate": rate,
+        "energy_uJ_per_chunk": energy,
+    }
+
+
+def run_variant(name: str) -> dict:
+    return ablation.run_variant(name, extra=denoiser_energy)
+
+
+def family(result: dict) -> str:
+    if result["policy"] == "ann":
+        return "ANN (LeRobot diffusion)"
+    overrides = result["overrides"]
+    if overrides.get("teacher_path"):
+        return "SDP + ANN teacher"
+    if overrides.get("spike_rate_weight"):
+        return "SDP + spike budget"
+    return "SDP"
+
+
+COLORS = {
+    "ANN (LeRobot diffusion)": "tab:gray",
+    "SDP": "tab:orange",
+    "SDP + spike budget": "tab:green",
+    "SDP + ANN teacher": "tab:purple",
+}
+
+
+def summarize(paths: list[Path]) -> list[dict]:
+    """One row per variant name over every file: mean, min and max action MSE, mean energy, seeds."""
+    rows = {}
+    for path in paths:
+        record = json.loads(Path(path).read_text())
+        for r in record["results"]:
+            row = rows.setdefault(r["name"], {"name": r["name"], "family": family(r), "runs": []})
+            row["runs"].append({"seed": record["setup"]["seed"], "steps": record["setup"]["steps"], **r})
+    out = []
+    for row in rows.values():
+        mse = [run["action_mse"] for run in row["runs"]]
+        energy = {p: sum(run["energy_uJ_per_chunk"][p] for run in row["runs"]) / len(mse) for p in PRICING}
+        rates = [run["mean_firing_rate"] for run in row["runs"] if run["mean_firing_rate"] is not None]
+        out.append(
+            {
+                "name": row["name"],
+                "family": row["family"],
+                "seeds": sorted(run["seed"] for run in row["runs"]),
+                "steps": sorted({run["steps"] for run in row["runs"]}),
+                "action_mse": sum(mse) / len(mse),
+                "action_mse_range": [min(mse), max(mse)],
+                "energy_uJ_per_chunk": energy,
+                "mean_firing_rate": sum(rates) / len(rates) if rates else None,
+            }
+        )
+    return sorted(out, key=lambda r: (r["family"], r["energy_uJ_per_chunk"][PRICING[0]]))
+
+
+def pareto(rows: list[dict], preset: str) -> list[dict]:
+    """The rows no cheaper row beats on action MSE, cheapest first."""
+    front, best = [], float("inf")
+    for row in sorted(rows, key=lambda r: r["energy_uJ_per_chunk"][preset]):
+        if row["action_mse"] < best:
+            front.append(row)
+            best = row["action_mse"]
+    return front
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(PRICING), figsize=(6 * len(PRICING), 4.6), sharey=True)
+    for ax, preset in zip(axes, PRICING, strict=True):
+        for fam, color in COLORS.items():
+            members = [r for r in rows if r["family"] == fam]
+            if not members:
+                continue
+            front = pareto(members, preset)
+            ax.plot(
+                [r["energy_uJ_per_chunk"][preset] for r in front],
+                [r["action_mse"] for r in front],
+                color=color,
+                lw=1,
+                alpha=0.6,
+            )
+            for r in members:
+                x, y = r["energy_uJ_per_chunk"][preset], r["action_mse"]
+                lo, hi = r["action_mse_range"]
+                ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="o", color=color, ms=5, capsize=2)
+                label = re.sub(r"teacher_path=\S+", "teacher", r["name"])
+                label = label.replace("down_dims=", "").replace("spike_rate_weight=", "budget ")
+                ax.annotate(label, (x, y), fontsize=6, xytext=(4, 3), textcoords="offset points")
+            ax.plot([], [], "o-", color=color, label=fam)
+        ax.set_xscale("log")
+        ax.set_xlabel(f"denoiser energy per action chunk, uJ ({CHUNK_STEPS} steps, {preset}; log)")
+        ax.set_title(f"priced {preset}", fontsize=9)
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_ylabel("held-out generated-action MSE (lower is better)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["plot"]:
+        import argparse
+
+        parser = argparse.ArgumentParser(prog="python -m benchmarks.frontier plot")
+        parser.add_argument("results", nargs="+", type=Path, help="JSON files written by this script")
+        parser.add_argument("--output", type=Path, required=True, help="the figure; its .json beside it")
+        args = parser.parse_args(argv[1:])
+        rows = summarize(args.results)
+        first = json.loads(args.results[0].read_text())["setup"]
+        seeds = sorted({s for r in rows for s in r["seeds"]})
+        steps = sorted({s for r in rows for s in r["steps"]})
+        title = (
+            f"Push-T, {'/'.join(map(str, steps))} training steps, batch {first['batch_size']}, "
+            f"seeds {', '.join(map(str, seeds))}; points: mean, bars: range over seeds; "
+            "lines: each family's Pareto frontier"
+        )
+        plot(rows, args.output, title)
+        summary = {"sources": [str(p) for p in args.results], "rows": rows}
+        args.output.with_suffix(".json").write_text(json.dumps(summary, indent=2))
+        print(f"wrote {args.output} and {args.output.with_suffix('.json')}")
+        return
+    for spec in [a for a in argv if a.startswith(("sdp", "ann"))]:
+        ablation.parse_variant(spec)  # a bad variant fails before the data is loaded
+    ablation.main(argv, run=run_variant, variants=DEFAULT_VARIANTS, tag="frontier")
+
+
+if __name__ == "__main__":
+    main()

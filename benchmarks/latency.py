@@ -1,0 +1,109 @@
+"""Action-chunk latency for control: batch 1, p50 and p99, against the time a chunk's actions last.
+
+    python -m benchmarks.latency                    # writes outputs/latency/latency.json
+    python -m benchmarks.latency --chunks 50 --sizes small
+
+On an idle machine, in one process: for each U-Net size of ``benchmarks.speed`` and each sampler
+(DDPM-100, DDIM-10, DDIM-4, DDIM-2) it generates ``--chunks`` action chunks at batch 1 for the ANN
+and for SDP at T_S in {1, 2, 4} (``predict_action_chunk``, one torch thread per ``--threads``),
+and reports the median and the 99th percentile (nearest rank), the ratio of SDP's median to the
+ANN's, and whether the p99 chunk fits the control budget ``n_action_steps / fps``: the time the
+chunk's executed actions last, inside which the next chunk must be ready (Push-T: 8 / 10 Hz =
+0.8 s). Untrained weights: on a CPU the arithmetic is dense whatever the spikes, so the time does
+not depend on training.
+"""
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from benchmarks.common import provenance
+from benchmarks.speed import SIZES, make_policy, time_chunk
+
+SAMPLERS = [("DDPM", 100), ("DDIM", 10), ("DDIM", 4), ("DDIM", 2)]
+POLICIES = [("ann", 4), ("sdp", 1), ("sdp", 2), ("sdp", 4)]
+
+
+def percentile(values: list[float], q: float) -> float:
+    """Nearest-rank percentile: the smallest value with at least q% of the values at or below it."""
+    ordered = sorted(values)
+    return ordered[max(0, math.ceil(q / 100 * len(ordered)) - 1)]
+
+
+def chunk_times(policy, scheduler: str, steps: int, chunks: int) -> list[float]:
+    """``chunks`` batch-1 chunk latencies in seconds, after two warm-up chunks."""
+    time_chunk(policy, scheduler, steps, repeats=1, warmup=2, device="cpu")  # sets the sampler, warms up
+    batch = {
+        "observation.state": torch.rand(1, 2, 2) * 2 - 1,
+        "observation.environment_state": torch.rand(1, 2, 16) * 2 - 1,
+    }
+    times = []
+    for _ in range(chunks):
+        t0 = time.perf_counter()
+        policy.predict_action_chunk(batch)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--chunks", type=int, default=50)
+    parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--fps", type=float, default=10.0, help="control rate (Push-T: 10 Hz)")
+    parser.add_argument("--output", type=Path, default=Path("outputs/latency/latency.json"))
+    args = parser.parse_args(argv)
+    if args.chunks < 1:
+        parser.error(f"--chunks must be >= 1, got {args.chunks}")
+    torch.set_num_threads(args.threads)
+    rows = []
+    jobs = [(size, kind, ts, s) for size in args.sizes for kind, ts in POLICIES for s in SAMPLERS]
+    for size, kind, ts, (scheduler, steps) in tqdm(jobs, desc="policies x samplers"):
+        dims, embed = SIZES[size]
+        policy = make_policy(kind, dims, embed, "cpu", snn_timesteps=ts)
+        budget = policy.config.n_action_steps / args.fps
+        times = chunk_times(policy, scheduler, steps, args.chunks)
+        p50, p99 = percentile(times, 50), percentile(times, 99)
+        rows.append(
+            {
+                "size": size,
+                "down_dims": list(dims),
+                "policy": kind,
+                "snn_timesteps": ts if kind == "sdp" else None,
+                "sampler": f"{scheduler}-{steps}",
+                "chunks": args.chunks,
+                "p50_s": p50,
+                "p99_s": p99,
+                "budget_s": budget,
+                "fits_budget_p99": p99 <= budget,
+            }
+        )
+    for row in rows:
+        ann = next(
+            r
+            for r in rows
+            if r["policy"] == "ann" and (r["size"], r["sampler"]) == (row["size"], row["sampler"])
+        )
+        row["p50_ratio_to_ann"] = row["p50_s"] / ann["p50_s"]
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    setup = {k: str(v) for k, v in vars(args).items()}
+    args.output.write_text(json.dumps({"provenance": provenance(), "setup": setup, "rows": rows}, indent=2))
+    print(
+        f"{'size':<8} {'policy':<7} {'sampler':<9} {'p50 s':>8} {'p99 s':>8} {'x ANN':>6}  fits {budget:.2f} s"
+    )
+    for r in rows:
+        name = "ANN" if r["policy"] == "ann" else f"SDP T{r['snn_timesteps']}"
+        print(
+            f"{r['size']:<8} {name:<7} {r['sampler']:<9} {r['p50_s']:8.3f} {r['p99_s']:8.3f} "
+            f"{r['p50_ratio_to_ann']:6.2f}  {'yes' if r['fits_budget_p99'] else 'no'}"
+        )
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
