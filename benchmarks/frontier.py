@@ -14,9 +14,9 @@ the int8 45 nm presets (``lerobot_sdp.energy``):
   for ``ENERGY_SAMPLES`` held-out frames) x E_AC + its float MACs x E_MAC;
 * the ANN: the MACs of its U-Net x E_MAC, the same hooks counting them.
 
-``plot`` draws held-out action MSE against energy per chunk (log axis), one panel per pricing,
-one colour per family with its Pareto frontier; variants run with several seeds show their mean
-and their range.
+``plot`` draws the held-out generated-action MSE and the held-out denoising loss against energy
+per chunk (log axis), one column per pricing, one colour per family with its Pareto frontier;
+variants run with several seeds show their mean and their range.
 """
 
 import json
@@ -95,78 +95,99 @@ COLORS = {
 }
 
 
+METRICS = {
+    "action_mse": "held-out generated-action MSE",
+    "held_out_loss": "held-out denoising loss",
+}
+
+
 def summarize(paths: list[Path]) -> list[dict]:
-    """One row per variant name over every file: mean, min and max action MSE, mean energy, seeds."""
+    """One row per variant and budget over every file: each metric's mean and range, mean energy, seeds."""
     rows = {}
     for path in paths:
         record = json.loads(Path(path).read_text())
+        steps = record["setup"]["steps"]
         for r in record["results"]:
-            row = rows.setdefault(r["name"], {"name": r["name"], "family": family(r), "runs": []})
-            row["runs"].append({"seed": record["setup"]["seed"], "steps": record["setup"]["steps"], **r})
+            row = rows.setdefault((r["name"], steps), {"name": r["name"], "family": family(r), "runs": []})
+            row["runs"].append({"seed": record["setup"]["seed"], "steps": steps, **r})
     out = []
     for row in rows.values():
-        mse = [run["action_mse"] for run in row["runs"]]
-        energy = {p: sum(run["energy_uJ_per_chunk"][p] for run in row["runs"]) / len(mse) for p in PRICING}
-        rates = [run["mean_firing_rate"] for run in row["runs"] if run["mean_firing_rate"] is not None]
-        out.append(
-            {
-                "name": row["name"],
-                "family": row["family"],
-                "seeds": sorted(run["seed"] for run in row["runs"]),
-                "steps": sorted({run["steps"] for run in row["runs"]}),
-                "action_mse": sum(mse) / len(mse),
-                "action_mse_range": [min(mse), max(mse)],
-                "energy_uJ_per_chunk": energy,
-                "mean_firing_rate": sum(rates) / len(rates) if rates else None,
-            }
-        )
-    return sorted(out, key=lambda r: (r["family"], r["energy_uJ_per_chunk"][PRICING[0]]))
+        runs = row["runs"]
+        energy = {p: sum(run["energy_uJ_per_chunk"][p] for run in runs) / len(runs) for p in PRICING}
+        rates = [run["mean_firing_rate"] for run in runs if run["mean_firing_rate"] is not None]
+        summary = {
+            "name": row["name"],
+            "family": row["family"],
+            "steps": runs[0]["steps"],
+            "seeds": sorted(run["seed"] for run in runs),
+            "energy_uJ_per_chunk": energy,
+            "mean_firing_rate": sum(rates) / len(rates) if rates else None,
+        }
+        for metric in METRICS:
+            values = [run[metric] for run in runs]
+            summary[metric] = sum(values) / len(values)
+            summary[f"{metric}_range"] = [min(values), max(values)]
+        out.append(summary)
+    return sorted(out, key=lambda r: (r["steps"], r["family"], r["energy_uJ_per_chunk"][PRICING[0]]))
 
 
-def pareto(rows: list[dict], preset: str) -> list[dict]:
-    """The rows no cheaper row beats on action MSE, cheapest first."""
+def pareto(rows: list[dict], preset: str, metric: str) -> list[dict]:
+    """The rows no cheaper row beats on ``metric``, cheapest first."""
     front, best = [], float("inf")
     for row in sorted(rows, key=lambda r: r["energy_uJ_per_chunk"][preset]):
-        if row["action_mse"] < best:
+        if row[metric] < best:
             front.append(row)
-            best = row["action_mse"]
+            best = row[metric]
     return front
 
 
+def label(name: str) -> str:
+    name = re.sub(r"teacher_path=\S+", "teacher", name)
+    name = name.replace("down_dims=", "").replace("teacher_weight=", "w=")
+    return name.replace("spike_rate_weight=", "budget ")
+
+
 def plot(rows: list[dict], path: Path, title: str) -> None:
+    """Each metric (rows of panels) against energy per chunk at each pricing (columns)."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(PRICING), figsize=(6 * len(PRICING), 4.6), sharey=True)
-    for ax, preset in zip(axes, PRICING, strict=True):
-        for fam, color in COLORS.items():
-            members = [r for r in rows if r["family"] == fam]
-            if not members:
-                continue
-            front = pareto(members, preset)
-            ax.plot(
-                [r["energy_uJ_per_chunk"][preset] for r in front],
-                [r["action_mse"] for r in front],
-                color=color,
-                lw=1,
-                alpha=0.6,
-            )
-            for r in members:
-                x, y = r["energy_uJ_per_chunk"][preset], r["action_mse"]
-                lo, hi = r["action_mse_range"]
-                ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="o", color=color, ms=5, capsize=2)
-                label = re.sub(r"teacher_path=\S+", "teacher", r["name"])
-                label = label.replace("down_dims=", "").replace("spike_rate_weight=", "budget ")
-                ax.annotate(label, (x, y), fontsize=6, xytext=(4, 3), textcoords="offset points")
-            ax.plot([], [], "o-", color=color, label=fam)
-        ax.set_xscale("log")
-        ax.set_xlabel(f"denoiser energy per action chunk, uJ ({CHUNK_STEPS} steps, {preset}; log)")
-        ax.set_title(f"priced {preset}", fontsize=9)
-        ax.grid(alpha=0.3, which="both")
-    axes[0].set_ylabel("held-out generated-action MSE (lower is better)")
-    axes[0].legend(fontsize=7)
+    fig, axes = plt.subplots(
+        len(METRICS),
+        len(PRICING),
+        figsize=(6 * len(PRICING), 4.2 * len(METRICS)),
+        sharey="row",
+        squeeze=False,
+    )
+    for (metric, metric_name), axes_row in zip(METRICS.items(), axes, strict=True):
+        for ax, preset in zip(axes_row, PRICING, strict=True):
+            for fam, color in COLORS.items():
+                members = [r for r in rows if r["family"] == fam]
+                if not members:
+                    continue
+                front = pareto(members, preset, metric)
+                xs = [r["energy_uJ_per_chunk"][preset] for r in front]
+                ax.plot(xs, [r[metric] for r in front], color=color, lw=1, alpha=0.6)
+                for i, r in enumerate(members):
+                    x, y = r["energy_uJ_per_chunk"][preset], r[metric]
+                    lo, hi = r[f"{metric}_range"]
+                    ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="o", color=color, ms=5, capsize=2)
+                    offset = (4, 3 - 8 * (i % 3))  # points of one family often sit at one energy
+                    ax.annotate(
+                        label(r["name"]), (x, y), fontsize=6, xytext=offset, textcoords="offset points"
+                    )
+                ax.plot([], [], "o-", color=color, label=fam)
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.set_xlabel(f"denoiser energy per action chunk, uJ ({CHUNK_STEPS} steps, {preset}; log)")
+            ax.set_title(f"{metric_name}, priced {preset}", fontsize=9)
+            ax.grid(alpha=0.3, which="both")
+        axes_row[0].set_ylabel(f"{metric_name} (lower is better)")
+    axes[0][0].legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -184,7 +205,7 @@ def main(argv: list[str] | None = None) -> None:
         rows = summarize(args.results)
         first = json.loads(args.results[0].read_text())["setup"]
         seeds = sorted({s for r in rows for s in r["seeds"]})
-        steps = sorted({s for r in rows for s in r["steps"]})
+        steps = sorted({r["steps"] for r in rows})
         title = (
             f"Push-T, {'/'.join(map(str, steps))} training steps, batch {first['batch_size']}, "
             f"seeds {', '.join(map(str, seeds))}; points: mean, bars: range over seeds; "

@@ -4,9 +4,9 @@
     python -m benchmarks.latency --chunks 50 --sizes small
 
 On an idle machine, in one process: for each U-Net size of ``benchmarks.speed`` and each sampler
-(DDPM-100, DDIM-10, DDIM-4, DDIM-2) it generates ``--chunks`` action chunks at batch 1 for the ANN
-and for SDP at T_S in {1, 2, 4} (``predict_action_chunk``, one torch thread per ``--threads``),
-and reports the median and the 99th percentile (nearest rank), the ratio of SDP's median to the
+(DDPM-100, DDIM-10, DDIM-4, DDIM-2) it generates ``--chunks`` action chunks (``--ddpm-chunks``
+for DDPM-100) at batch 1 for the ANN and for SDP at T_S in {1, 2, 4} (``predict_action_chunk``,
+``--threads`` torch threads), and reports the median and the 99th percentile (nearest rank), the ratio of SDP's median to the
 ANN's, and whether the p99 chunk fits the control budget ``n_action_steps / fps``: the time the
 chunk's executed actions last, inside which the next chunk must be ready (Push-T: 8 / 10 Hz =
 0.8 s). Untrained weights: on a CPU the arithmetic is dense whatever the spikes, so the time does
@@ -52,14 +52,15 @@ def chunk_times(policy, scheduler: str, steps: int, chunks: int) -> list[float]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--chunks", type=int, default=50)
+    parser.add_argument("--chunks", type=int, default=50, help="chunks per row of the DDIM samplers")
+    parser.add_argument("--ddpm-chunks", type=int, default=20, help="chunks per DDPM-100 row (10x slower)")
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--fps", type=float, default=10.0, help="control rate (Push-T: 10 Hz)")
     parser.add_argument("--output", type=Path, default=Path("outputs/latency/latency.json"))
     args = parser.parse_args(argv)
-    if args.chunks < 1:
-        parser.error(f"--chunks must be >= 1, got {args.chunks}")
+    if min(args.chunks, args.ddpm_chunks) < 1:
+        parser.error(f"--chunks and --ddpm-chunks must be >= 1, got {args.chunks} and {args.ddpm_chunks}")
     torch.set_num_threads(args.threads)
     rows = []
     jobs = [(size, kind, ts, s) for size in args.sizes for kind, ts in POLICIES for s in SAMPLERS]
@@ -67,7 +68,9 @@ def main(argv: list[str] | None = None) -> None:
         dims, embed = SIZES[size]
         policy = make_policy(kind, dims, embed, "cpu", snn_timesteps=ts)
         budget = policy.config.n_action_steps / args.fps
-        times = chunk_times(policy, scheduler, steps, args.chunks)
+        times = chunk_times(
+            policy, scheduler, steps, args.ddpm_chunks if scheduler == "DDPM" else args.chunks
+        )
         p50, p99 = percentile(times, 50), percentile(times, 99)
         rows.append(
             {
@@ -76,7 +79,7 @@ def main(argv: list[str] | None = None) -> None:
                 "policy": kind,
                 "snn_timesteps": ts if kind == "sdp" else None,
                 "sampler": f"{scheduler}-{steps}",
-                "chunks": args.chunks,
+                "chunks": len(times),
                 "p50_s": p50,
                 "p99_s": p99,
                 "budget_s": budget,

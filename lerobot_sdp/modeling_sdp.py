@@ -103,8 +103,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         if distill:
             captured = {}
             handle = self.diffusion.unet.register_forward_hook(
-                lambda m, args, kwargs, out: captured.update(args=args, kwargs=kwargs, out=out),
-                with_kwargs=True,
+                lambda module, args, out: captured.update(args=args, out=out)
             )
             try:
                 loss, _ = super().forward(batch)
@@ -124,7 +123,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             diagnostics["spike_penalty"] = penalty.item()
         return loss, diagnostics
 
-    def _teacher_loss(self, batch: dict[str, Tensor], args: tuple, kwargs: dict, out: Tensor) -> Tensor:
+    def _teacher_loss(self, batch: dict[str, Tensor], args: tuple, out: Tensor) -> Tensor:
         """MSE between the student's denoiser output ``out`` and the teacher's at the same noisy
         chunk and timestep (``args``) and the same observation, over every horizon step."""
         device = out.device
