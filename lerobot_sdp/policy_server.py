@@ -45,9 +45,9 @@ class SDPPolicyServer(lerobot_server.PolicyServer):
                 shape = tuple(self.policy.config.env_state_feature.shape)
                 self.policy = None
                 raise ValueError(
-                    f"this SDP takes `observation.environment_state` (shape {shape}), which LeRobot's robot client never sends (it sends "
-                    "observation.state and camera images): serve an image SDP, or run this one in "
-                    "simulation with lerobot-eval."
+                    f"this SDP takes `observation.environment_state` (shape {shape}), which LeRobot's "
+                    "robot client never sends (it sends observation.state and camera images): serve an "
+                    "image SDP, or run this one in simulation with lerobot-eval."
                 )
             self.policy.reset()
         return reply

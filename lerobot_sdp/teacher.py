@@ -3,8 +3,8 @@
 With ``teacher_path`` set, every training step also runs the teacher's U-Net on the student's
 own noisy action chunk, diffusion timestep and observation, and adds
 ``teacher_weight x MSE(student output, teacher output)`` to the data loss (knowledge
-distillation, Hinton et al. 2015, on the denoiser's output). The teacher's target is dense where
-the data's is one sample of a noisy regression, which is the help a spike code needs most.
+distillation, Hinton et al. 2015, on the denoiser's output). The teacher's output is its estimate
+of the clean chunk given the noisy one, where the data gives one sample of it.
 
 The teacher is loaded through LeRobot (``DiffusionPolicy.from_pretrained``) at the first training
 step, kept outside the module tree (so it is neither saved in the SDP checkpoint nor moved or
@@ -30,7 +30,7 @@ MATCHING_FIELDS = (
 
 
 def teacher_mismatches(student, teacher) -> list[str]:
-    """Every way the teacher's config does not fit the student's, as ``"field: teacher X, student Y"``."""
+    """Every way the teacher's config does not fit the SDP ``student``'s, as ``"field: teacher X, SDP Y"``."""
     out = []
     for name in MATCHING_FIELDS:
         if getattr(teacher, name) != getattr(student, name):
