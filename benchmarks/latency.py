@@ -23,7 +23,7 @@ import torch
 from tqdm import tqdm
 
 from benchmarks.common import provenance
-from benchmarks.speed import SIZES, make_policy, time_chunk
+from benchmarks.speed import SIZES, make_policy, set_sampler, train_batch
 
 SAMPLERS = [("DDPM", 100), ("DDIM", 10), ("DDIM", 4), ("DDIM", 2)]
 POLICIES = [("ann", 4), ("sdp", 1), ("sdp", 2), ("sdp", 4)]
@@ -37,11 +37,10 @@ def percentile(values: list[float], q: float) -> float:
 
 def chunk_times(policy, scheduler: str, steps: int, chunks: int) -> list[float]:
     """``chunks`` batch-1 chunk latencies in seconds, after two warm-up chunks."""
-    time_chunk(policy, scheduler, steps, repeats=1, warmup=2, device="cpu")  # sets the sampler, warms up
-    batch = {
-        "observation.state": torch.rand(1, 2, 2) * 2 - 1,
-        "observation.environment_state": torch.rand(1, 2, 16) * 2 - 1,
-    }
+    set_sampler(policy, scheduler, steps)
+    batch = {k: v for k, v in train_batch(1, "cpu").items() if k.startswith("observation.")}
+    for _ in range(2):
+        policy.predict_action_chunk(batch)
     times = []
     for _ in range(chunks):
         t0 = time.perf_counter()

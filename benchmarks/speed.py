@@ -129,7 +129,8 @@ def saved_activation_mb(policy, batch):
     return total / 2**20
 
 
-def time_chunk(policy, scheduler, steps, repeats, warmup, device):
+def set_sampler(policy, scheduler: str, steps: int) -> None:
+    """Sample with ``scheduler`` ("DDPM" / "DDIM") in ``steps`` denoising steps, in eval mode."""
     from lerobot.policies.diffusion.modeling_diffusion import _make_noise_scheduler
 
     cfg = policy.config
@@ -145,6 +146,10 @@ def time_chunk(policy, scheduler, steps, repeats, warmup, device):
     )
     policy.diffusion.num_inference_steps = steps
     policy.eval()
+
+
+def time_chunk(policy, scheduler, steps, repeats, warmup, device):
+    set_sampler(policy, scheduler, steps)
     batch = {k: v[:1] for k, v in train_batch(1, device).items() if k.startswith("observation.")}
     return median_time(lambda: policy.predict_action_chunk(batch), repeats, warmup, device)
 

@@ -133,10 +133,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         elif next(teacher.parameters()).device != device:
             teacher.to(device)
         with torch.no_grad():
-            batch = dict(batch)
-            if self.config.image_features:  # as DiffusionPolicy.forward stacks them for compute_loss
-                batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
-            cond = teacher.diffusion._prepare_global_conditioning(batch)
+            cond = teacher.diffusion._prepare_global_conditioning(self._stack_images(batch))
             target = teacher.diffusion.unet(*args, global_cond=cond)
         return torch.nn.functional.mse_loss(out, target)
 
@@ -188,11 +185,17 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         """
         self._check_observation(batch, history=False)
         self._check_batch_size(batch)
-        batch = {k: v for k, v in batch.items() if k != ACTION}
-        if self.config.image_features:
-            batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
+        batch = self._stack_images({k: v for k, v in batch.items() if k != ACTION})
         self._queues = populate_queues(self._queues, batch)
         return self.predict_action_chunk(batch, noise=noise)
+
+    def _stack_images(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """A copy of ``batch`` with the cameras stacked under ``observation.images``, as
+        DiffusionPolicy's forward and select_action hand them to the diffusion model."""
+        batch = dict(batch)
+        if self.config.image_features:
+            batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
+        return batch
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

@@ -16,18 +16,22 @@ SHARED_DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "dat
 PUSHT_ZARR = os.path.abspath(os.path.join(SHARED_DATA, "pusht", "pusht_cchi_v7_replay.zarr"))
 
 
-def small_config(**overrides) -> SpikingDiffusionConfig:
-    """Push-T low-dim features with a small U-Net, for fast CPU tests."""
+def small_network(**overrides) -> dict:
+    """Config kwargs for Push-T low-dim features and a small U-Net, SDP's or LeRobot's Diffusion's."""
     kwargs = dict(
         input_features=dict(PUSHT_FEATURES),
         output_features=dict(ACTION_FEATURES),
         device="cpu",
         down_dims=(32, 64, 128),
         diffusion_step_embed_dim=32,
-        num_inference_steps=3,
     )
     kwargs.update(overrides)
-    return SpikingDiffusionConfig(**kwargs)
+    return kwargs
+
+
+def small_config(**overrides) -> SpikingDiffusionConfig:
+    """SDP on :func:`small_network`, for fast CPU tests."""
+    return SpikingDiffusionConfig(**small_network(**{"num_inference_steps": 3, **overrides}))
 
 
 def pusht_batch(batch_size: int = 4, horizon: int = 16, n_obs_steps: int = 2, seed: int = 0) -> dict:

@@ -14,7 +14,7 @@ from safetensors.torch import load_file, save_file
 from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
 from lerobot_sdp.spiking_unet import SpikeGroupNorm
 
-from .conftest import ACTION_FEATURES, PUSHT_FEATURES, pusht_batch, small_config
+from .conftest import ACTION_FEATURES, PUSHT_FEATURES, pusht_batch, small_config, small_network
 from .hub_cache import publish_to_cache
 
 
@@ -362,16 +362,7 @@ def _save_ann_checkpoint(folder, **overrides):
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
-    kwargs = dict(
-        input_features=dict(PUSHT_FEATURES),
-        output_features=dict(ACTION_FEATURES),
-        device="cpu",
-        down_dims=(32, 64, 128),
-        diffusion_step_embed_dim=32,
-        horizon=16,
-        n_action_steps=8,
-        pretrained_backbone_weights=None,
-    )
+    kwargs = small_network(horizon=16, n_action_steps=8, pretrained_backbone_weights=None)
     kwargs.update(overrides)
     torch.manual_seed(1)
     DiffusionPolicy(DiffusionConfig(**kwargs)).save_pretrained(folder)
