@@ -134,7 +134,8 @@ def run_variant(name: str, spec: str | None = None, init=None, extra=None) -> di
 
     ``init(policy)`` runs after it is built; ``extra(policy, config, held_out)`` after it is scored,
     and its dict joins the result. With ``--save`` the trained policy is saved (``save_pretrained``)
-    to ``<output>/<tag>/<name with spaces as _>``, a checkpoint LeRobot loads (weights and config).
+    to ``<output>/<tag>/<name with spaces as _>`` with its processors: a checkpoint that
+    ``lerobot-eval --policy.path`` runs.
     """
     kind, overrides = parse_variant(spec or name)
     args, features, train, held_out = DATA["args"], DATA["features"], DATA["train"], DATA["held_out"]
@@ -192,8 +193,11 @@ def run_variant(name: str, spec: str | None = None, init=None, extra=None) -> di
         result.update({f"ema_{k}": v for k, v in score(policy, config, held_out, args).items()})
     if extra is not None:
         result.update(extra(policy, config, held_out))
-    if args.save:
-        policy.save_pretrained(args.output / args.tag / name.replace(" ", "_"))
+    if args.save:  # weights, config and the processors with the dataset's statistics
+        folder = args.output / args.tag / name.replace(" ", "_")
+        policy.save_pretrained(folder)
+        for processor in make_pre_post_processors(config, dataset_stats=DATA["stats"]):
+            processor.save_pretrained(folder)
     print(
         f"{name:<26} held-out loss {result['held_out_loss']:.4f}  action MSE {result['action_mse']:.4f}  "
         f"train {train_s:.0f} s  zero-grad tensors {len(zero_grad_tensors)}"
@@ -310,7 +314,7 @@ def main(
     train = load_split(meta, reference, list(range(0, 196)))
     held_out = load_split(meta, reference, list(range(196, meta.total_episodes)))
     print(f"{len(train['action'])} training frames, {len(held_out['action'])} held-out frames in memory")
-    DATA.update(args=args, features=features, train=train, held_out=held_out)
+    DATA.update(args=args, features=features, stats=meta.stats, train=train, held_out=held_out)
     with mp.get_context("fork").Pool(args.jobs, maxtasksperchild=1) as pool:
         results = list(tqdm(pool.imap(run, args.variants), total=len(args.variants), desc="variants"))
     args.output.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 from huggingface_hub import ModelCard
 from huggingface_hub.errors import HFValidationError
+from lerobot.configs.types import NormalizationMode
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_IMAGES
@@ -36,6 +37,10 @@ from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 from lerobot_sdp.model_card import make_model_card
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
 from lerobot_sdp.teacher import load_teacher
+
+# Normalized observations lie in [-1, 1] on the training data (MIN_MAX) or within a few standard
+# deviations (MEAN_STD); a magnitude above this is a feature the preprocessor did not normalize.
+NORMALIZED_LIMIT = 100.0
 
 
 class SpikingDiffusionPolicy(DiffusionPolicy):
@@ -207,8 +212,9 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
 
     def _check_observation(self, batch: dict[str, Tensor], history: bool, training: bool = False) -> None:
         """Every input feature present as a tensor of the weights' dtype, shaped (batch,
-        n_obs_steps, *shape) with ``history`` or (batch, *shape) without, and free of NaN and
-        inf: a clear error naming the key, not a shape error deep in the U-Net or a NaN action."""
+        n_obs_steps, *shape) with ``history`` or (batch, *shape) without, free of NaN and inf,
+        and, where normalized, within ``NORMALIZED_LIMIT``: a clear error naming the key, not a
+        shape error deep in the U-Net, a NaN action or an action from raw values."""
         dtype = self.diffusion.unet.decoder.conv.weight.dtype
         keys = [*self.config.input_features, *([ACTION] if training else [])]
         for key in keys:
@@ -240,6 +246,18 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 bad = (~torch.isfinite(value)).nonzero()[0].tolist()
                 what = "to train on it" if training else "to generate an action"
                 raise ValueError(f"`{key}` contains NaN or inf (first at index {bad}); refusing {what}.")
+            mode = self.config.normalization_mapping.get(
+                self.config.input_features[key].type.value if key != ACTION else "ACTION"
+            )
+            if mode not in (None, NormalizationMode.IDENTITY) and value.abs().max() > NORMALIZED_LIMIT:
+                index = (value.abs() > NORMALIZED_LIMIT).nonzero()[0].tolist()
+                raise ValueError(
+                    f"`{key}` reaches the policy with |value| {value[tuple(index)].item():.4g} at index {index}, "
+                    f"above {NORMALIZED_LIMIT:g}: {mode.value} normalization puts the training data within a few "
+                    "units, so this observation was not normalized. Does the preprocessor's normalizer have "
+                    f"statistics for `{key}`? Recompute them from the dataset (lerobot-train saves them "
+                    "with the checkpoint)."
+                )
 
     def _check_batch_size(self, batch: dict[str, Tensor]) -> None:
         """The observation's batch is the one whose history and actions are queued."""

@@ -17,6 +17,7 @@ LIF node, never on two spike tensors (Fig. 3(b), which would give ternary values
 """
 
 import torch
+import torch.nn.functional as F
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
@@ -32,6 +33,30 @@ def fold_time(x: Tensor) -> Tensor:
 def unfold_time(x: Tensor, t: int) -> Tensor:
     """(T * B, ...) -> (T, B, ...)."""
     return x.view(t, -1, *x.shape[1:])
+
+
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` that, without autograd, runs as one matrix product over unfolded windows.
+
+    With T_S folded into the batch, a batch-1 action chunk reaches each conv as T_S short
+    sequences (length 4 to 16 here). For those, reading the weight once in a GEMM (im2col) is
+    up to twice as fast on a CPU as the library convolution, which is tuned for long inputs;
+    with autograd on (training) the library convolution runs. Same parameters, same state dict.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.is_grad_enabled() or self.groups != 1 or isinstance(self.padding, str):
+            return super().forward(x)
+        (k,), (stride,), (pad,), (dilation,) = self.kernel_size, self.stride, self.padding, self.dilation
+        if dilation != 1 or self.padding_mode != "zeros":
+            return super().forward(x)
+        n, c, _ = x.shape
+        windows = F.pad(x, (pad, pad)).unfold(2, k, stride)  # (N, C, L_out, k)
+        length = windows.shape[2]
+        windows = windows.permute(0, 2, 1, 3).reshape(n * length, c * k)
+        weight = self.weight.view(self.out_channels, c * k)
+        out = windows @ weight.t() if self.bias is None else torch.addmm(self.bias, windows, weight.t())
+        return out.view(n, length, -1).transpose(1, 2)
 
 
 def make_lif(channels: int, config) -> LIFNode:
@@ -101,18 +126,18 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         k = config.kernel_size
         self.out_channels = out_channels
         self.use_film_scale_modulation = config.use_film_scale_modulation
-        self.conv1 = nn.Conv1d(in_channels, out_channels, k, padding=k // 2)
+        self.conv1 = Conv1d(in_channels, out_channels, k, padding=k // 2)
         self.norm1 = SpikeGroupNorm(config.n_groups, out_channels, config.norm_over_time)
         cond_channels = out_channels * 2 if self.use_film_scale_modulation else out_channels
         # Not LeRobot's name (cond_encoder): checkpoints of the (1 + scale) block fit these shapes
         # but compute another function; under a new name they fail to load instead of running.
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cond_channels))
         self.lif1 = make_lif(out_channels, config)
-        self.conv2 = nn.Conv1d(out_channels, out_channels, k, padding=k // 2)
+        self.conv2 = Conv1d(out_channels, out_channels, k, padding=k // 2)
         self.norm2 = SpikeGroupNorm(config.n_groups, out_channels, config.norm_over_time)
         self.residual_conv = (
             nn.Sequential(
-                nn.Conv1d(in_channels, out_channels, 1),
+                Conv1d(in_channels, out_channels, 1),
                 SpikeGroupNorm(config.n_groups, out_channels, config.norm_over_time),
             )
             if in_channels != out_channels
@@ -150,7 +175,7 @@ class TemporalEncodingBlock(nn.Module):
         super().__init__()
         k = config.kernel_size
         self.snn_timesteps = config.snn_timesteps
-        self.conv = nn.Conv1d(action_dim, out_channels, k, padding=k // 2)
+        self.conv = Conv1d(action_dim, out_channels, k, padding=k // 2)
         self.norm = nn.GroupNorm(config.n_groups, out_channels)
         self.lif = make_lif(out_channels, config)
 
@@ -173,7 +198,7 @@ class TemporalDecodingBlock(nn.Module):
         self, in_channels: int, action_dim: int, snn_timesteps: int, cond_dim: int = 0, horizon: int = 0
     ):
         super().__init__()
-        self.conv = nn.Conv1d(in_channels, action_dim, 1)
+        self.conv = Conv1d(in_channels, action_dim, 1)
         self.timestep_weights = nn.Parameter(torch.full((snn_timesteps,), 1.0 / snn_timesteps))
         self.condition_skip = None
         if cond_dim:
@@ -225,7 +250,7 @@ class SpikingConditionalUnet1d(nn.Module):
         for i, (c_in, c_out) in enumerate(in_out):
             is_last = i == len(in_out) - 1
             downsample = (
-                nn.Identity() if is_last else ConvNormLIF(nn.Conv1d(c_out, c_out, 3, 2, 1), c_out, config)
+                nn.Identity() if is_last else ConvNormLIF(Conv1d(c_out, c_out, 3, 2, 1), c_out, config)
             )
             self.down_modules.append(
                 nn.ModuleList([res_block(c_in, c_out), res_block(c_out, c_out), downsample])
@@ -241,7 +266,7 @@ class SpikingConditionalUnet1d(nn.Module):
             )
 
         k = config.kernel_size
-        self.final_conv = ConvNormLIF(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
+        self.final_conv = ConvNormLIF(Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
         self.decoder = TemporalDecodingBlock(
             dims[0],
             action_dim,

@@ -285,6 +285,28 @@ def _train_two_steps(data: Path, out: Path, *extra: str) -> str:
     )
 
 
+def test_two_process_data_parallel_run_trains_and_exits(trained):
+    """torchrun --nproc_per_node 2 lerobot-train (gloo on CPU): both ranks train, rank 0 saves,
+    and every process exits: a rank or a thread left waiting would run into the timeout."""
+    tmp, data, _, _ = trained
+    out = tmp / "train_ddp"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    command = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-train")]
+    try:
+        proc = subprocess.run(
+            [*command, "--policy.type=sdp", f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}",
+             *TINY_POLICY, "--steps=2", "--save_freq=2", "--batch_size=4", "--num_workers=0",
+             "--env_eval_freq=0", f"--output_dir={out}"],
+            capture_output=True, text=True, env=env, timeout=300,
+        )  # fmt: skip
+    except subprocess.TimeoutExpired as e:
+        pytest.fail(f"the two-process run did not exit within 300 s:\n{(e.stderr or b'')[-3000:]}")
+    assert proc.returncode == 0, proc.stderr[-5000:]
+    assert "Effective batch size: 4 x 2 = 8" in proc.stderr
+    assert "End of training" in proc.stderr
+    assert (out / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()
+
+
 def test_lerobot_train_with_amp_on_cpu(trained):
     """--policy.use_amp=true trains in bf16 autocast on CPU; the thresholds are saved in fp32."""
     tmp, data, _, _ = trained

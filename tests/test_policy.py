@@ -179,6 +179,37 @@ def test_the_preprocessor_names_an_observation_of_the_wrong_width_also_after_loa
         make_pre_post_processors(cfg, dataset_stats=bad_shape)
 
 
+def test_an_observation_a_loaded_preprocessor_left_unnormalized_is_refused(tmp_path):
+    """A saved normalizer state without a feature's statistics passes it through raw (LeRobot's
+    normalizer skips keys it has no stats for); the policy refuses it rather than act on it."""
+    cfg = small_config()
+    stats = {
+        k: {"min": torch.zeros(ft.shape), "max": torch.ones(ft.shape) * 512}
+        for k, ft in {**PUSHT_FEATURES, **ACTION_FEATURES}.items()
+    }
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    (state_file,) = tmp_path.glob("policy_preprocessor_*normalizer*.safetensors")
+    state = load_file(state_file)
+    save_file({k: v for k, v in state.items() if "environment_state" not in k}, state_file)
+    loaded, _ = make_pre_post_processors(cfg, pretrained_path=str(tmp_path))
+    policy = _policy()
+    policy.eval()
+    raw = {"observation.environment_state": torch.full((16,), 300.0), "observation.state": torch.zeros(2)}
+    with pytest.raises(
+        ValueError, match=r"`observation.environment_state` reaches the policy with \|value\| 300"
+    ):
+        policy.select_action(loaded(raw))
+    ok = pre({"observation.environment_state": torch.full((16,), 300.0), "observation.state": torch.zeros(2)})
+    assert torch.isfinite(policy.select_action(ok)).all()  # the same observation, normalized
+    batch = pusht_batch()
+    batch["observation.state"] = batch["observation.state"] * 512  # training on raw values, too
+    policy.train()
+    with pytest.raises(ValueError, match=r"`observation.state` reaches the policy"):
+        policy.forward(batch)
+
+
 def test_training_forward_logs_spiking_diagnostics():
     policy = _policy()
     policy.train()

@@ -8,6 +8,7 @@ from torch import nn
 from lerobot_sdp import SpikingDiffusionPolicy
 from lerobot_sdp.spiking import SURROGATES
 from lerobot_sdp.spiking_unet import (
+    Conv1d,
     ConvNormLIF,
     SpikeGroupNorm,
     SpikingConditionalResidualBlock1d,
@@ -37,6 +38,31 @@ def _inputs(batch=3, seed=0):
 
 def _is_binary(t):
     return bool(((t == 0) | (t == 1)).all())
+
+
+@pytest.mark.parametrize(
+    "kwargs, length",
+    [
+        (dict(kernel_size=5, padding=2), 16),
+        (dict(kernel_size=3, stride=2, padding=1), 7),  # the downsampling conv, odd length
+        (dict(kernel_size=1), 4),
+        (dict(kernel_size=5, padding=2, bias=False), 8),
+    ],
+)
+def test_conv1d_without_autograd_matches_the_library_convolution(kwargs, length):
+    torch.manual_seed(0)
+    conv = Conv1d(6, 10, **kwargs)
+    reference = nn.Conv1d(6, 10, **kwargs)
+    reference.load_state_dict(conv.state_dict())
+    for x in (torch.randn(4, 6, length), (torch.rand(4, 6, length) > 0.7).float()):
+        with torch.no_grad():
+            fast = conv(x)
+            expected = reference(x)
+        assert fast.shape == expected.shape
+        torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-5)
+        with_grad = conv(x.requires_grad_())  # the library path, differentiable
+        assert with_grad.requires_grad
+        torch.testing.assert_close(with_grad.detach(), expected)
 
 
 def test_output_shape_matches_ann_unet():
