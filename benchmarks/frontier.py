@@ -14,19 +14,28 @@ the int8 45 nm presets (``lerobot_sdp.energy``):
   for ``ENERGY_SAMPLES`` held-out frames) x E_AC + its float MACs x E_MAC;
 * the ANN: the MACs of its U-Net x E_MAC, the same hooks counting them.
 
-``plot`` draws the held-out generated-action MSE and the held-out denoising loss against energy
-per chunk (log axis), one column per pricing, one colour per family with its Pareto frontier;
-variants run with several seeds show their mean and their range.
+``eval`` rolls out the policies a run saved (``--save``) in gym-pusht with ``lerobot-eval``
+(``--episodes`` episodes at each of ``--env-seeds``, DDIM-10) and adds their coverage and success
+to the run's JSON (``closed_loop``, with its own provenance).
+
+``plot`` draws the held-out generated-action MSE and the held-out denoising loss, and where the
+runs were evaluated the Push-T coverage and success, against energy per chunk (log axis), one
+column per pricing, one colour per family with its Pareto frontier; variants run with several
+seeds show their mean and their range.
+
+    python -m benchmarks.frontier eval outputs/frontier/frontier_s1000.json --env-seeds 1000 2000
 """
 
 import json
 import re
+import subprocess
 import sys
 from pathlib import Path
 
 import torch
 
 from benchmarks import ablation
+from benchmarks.common import provenance
 from lerobot_sdp import SpikingDiffusionPolicy
 from lerobot_sdp.energy import ENERGY_PRESETS_PJ, measure_energy
 from lerobot_sdp.energy.counting import count_ann_twin
@@ -95,10 +104,58 @@ COLORS = {
 }
 
 
-METRICS = {
-    "action_mse": "held-out generated-action MSE",
-    "held_out_loss": "held-out denoising loss",
+METRICS = {  # name -> (axis label, higher is better)
+    "action_mse": ("held-out generated-action MSE", False),
+    "held_out_loss": ("held-out denoising loss", False),
+    "coverage": ("Push-T coverage (max reward), DDIM-10", True),
+    "success": ("Push-T success rate, DDIM-10", True),
 }
+
+
+def closed_loop(path: Path, episodes: int, env_seeds: list[int]) -> None:
+    """``lerobot-eval`` each policy the run ``path`` saved, at each env seed, into ``path``'s results."""
+    record = json.loads(path.read_text())
+    folder = path.parent / path.stem
+    bin_dir = Path(sys.executable).parent
+    for result in record["results"]:
+        policy = folder / result["name"].replace(" ", "_")
+        if not (policy / "config.json").is_file():
+            raise FileNotFoundError(f"{policy}: no saved policy; run the frontier with --save first")
+        runs = result.setdefault("closed_loop", {})
+        for env_seed in env_seeds:
+            out = policy.with_name(policy.name + ".eval") / f"ddim10_seed{env_seed}"
+            if str(env_seed) in runs:
+                continue
+            command = [
+                str(bin_dir / "lerobot-eval"),
+                f"--policy.path={policy}",
+                "--env.type=pusht",
+                "--env.obs_type=environment_state_agent_pos",
+                f"--eval.n_episodes={episodes}",
+                f"--eval.batch_size={episodes}",
+                "--eval.use_async_envs=false",
+                f"--seed={env_seed}",
+                "--policy.noise_scheduler_type=DDIM",
+                "--policy.num_inference_steps=10",
+                f"--output_dir={out}",
+            ]
+            if not (out / "eval_info.json").is_file():  # else: this very command ran already
+                proc = subprocess.run(command, capture_output=True, text=True)
+                if proc.returncode:
+                    raise RuntimeError(f"lerobot-eval failed for {policy}:\n{proc.stderr[-3000:]}")
+            overall = json.loads((out / "eval_info.json").read_text())["overall"]
+            if overall["n_episodes"] != episodes:
+                raise ValueError(f"{out} holds {overall['n_episodes']} episodes, not {episodes}: remove it")
+            runs[str(env_seed)] = {
+                "coverage": overall["avg_max_reward"],
+                "success": overall["pc_success"] / 100,
+                "n_episodes": overall["n_episodes"],
+                "eval_s": overall["eval_s"],
+            }
+            print(f"{result['name']:<40} env seed {env_seed}: coverage {runs[str(env_seed)]['coverage']:.3f}, "
+                  f"success {overall['pc_success']:.0f}%")  # fmt: skip
+            record.setdefault("closed_loop_provenance", provenance())
+            path.write_text(json.dumps(record, indent=2, default=str))  # after every eval: resumable
 
 
 def summarize(paths: list[Path]) -> list[dict]:
@@ -123,8 +180,16 @@ def summarize(paths: list[Path]) -> list[dict]:
             "energy_uJ_per_chunk": energy,
             "mean_firing_rate": sum(rates) / len(rates) if rates else None,
         }
+        for run in runs:  # closed-loop scores: the mean over env seeds, one value per training seed
+            for metric in ("coverage", "success"):
+                evals = [e[metric] for e in run.get("closed_loop", {}).values()]
+                if evals:
+                    run[metric] = sum(evals) / len(evals)
+                    summary[f"{metric}_episodes"] = sum(e["n_episodes"] for e in run["closed_loop"].values())
         for metric in METRICS:
-            values = [run[metric] for run in runs]
+            values = [run[metric] for run in runs if metric in run]
+            if len(values) < len(runs):
+                continue  # not every seed has it: no mean over a part
             summary[metric] = sum(values) / len(values)
             summary[f"{metric}_range"] = [min(values), max(values)]
         out.append(summary)
@@ -133,11 +198,12 @@ def summarize(paths: list[Path]) -> list[dict]:
 
 def pareto(rows: list[dict], preset: str, metric: str) -> list[dict]:
     """The rows no cheaper row beats on ``metric``, cheapest first."""
+    sign = -1 if METRICS[metric][1] else 1
     front, best = [], float("inf")
     for row in sorted(rows, key=lambda r: r["energy_uJ_per_chunk"][preset]):
-        if row[metric] < best:
+        if sign * row[metric] < best:
             front.append(row)
-            best = row[metric]
+            best = sign * row[metric]
     return front
 
 
@@ -155,17 +221,18 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    metrics = {m: METRICS[m] for m in METRICS if any(m in r for r in rows)}
     fig, axes = plt.subplots(
-        len(METRICS),
+        len(metrics),
         len(PRICING),
-        figsize=(6 * len(PRICING), 4.2 * len(METRICS)),
+        figsize=(6 * len(PRICING), 4.2 * len(metrics)),
         sharey="row",
         squeeze=False,
     )
-    for (metric, metric_name), axes_row in zip(METRICS.items(), axes, strict=True):
+    for (metric, (metric_name, higher)), axes_row in zip(metrics.items(), axes, strict=True):
         for ax, preset in zip(axes_row, PRICING, strict=True):
             for fam, color in COLORS.items():
-                members = [r for r in rows if r["family"] == fam]
+                members = [r for r in rows if r["family"] == fam and metric in r]
                 if not members:
                     continue
                 front = pareto(members, preset, metric)
@@ -186,7 +253,7 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
             ax.set_xlabel(f"denoiser energy per action chunk, uJ ({CHUNK_STEPS} steps, {preset}; log)")
             ax.set_title(f"{metric_name}, priced {preset}", fontsize=9)
             ax.grid(alpha=0.3, which="both")
-        axes_row[0].set_ylabel(f"{metric_name} (lower is better)")
+        axes_row[0].set_ylabel(f"{metric_name} ({'higher' if higher else 'lower'} is better)", fontsize=8)
     axes[0][0].legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
@@ -195,6 +262,19 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["eval"]:
+        import argparse
+
+        parser = argparse.ArgumentParser(prog="python -m benchmarks.frontier eval")
+        parser.add_argument("results", nargs="+", type=Path, help="JSON files of runs made with --save")
+        parser.add_argument("--episodes", type=int, default=50, help="episodes per env seed")
+        parser.add_argument("--env-seeds", type=int, nargs="+", default=[1000, 2000])
+        args = parser.parse_args(argv[1:])
+        if args.episodes < 1:
+            parser.error(f"--episodes must be >= 1, got {args.episodes}")
+        for path in args.results:
+            closed_loop(path, args.episodes, args.env_seeds)
+        return
     if argv[:1] == ["plot"]:
         import argparse
 

@@ -1,7 +1,7 @@
 """Action-chunk latency for control: batch 1, p50 and p99, against the time a chunk's actions last.
 
     python -m benchmarks.latency                    # writes outputs/latency/latency.json
-    python -m benchmarks.latency --chunks 50 --sizes small
+    python -m benchmarks.latency --chunks 50 --sizes small --samplers DDIM-10 DDIM-4
 
 On an idle machine, in one process: for each U-Net size of ``benchmarks.speed`` and each sampler
 (DDPM-100, DDIM-10, DDIM-4, DDIM-2) it generates ``--chunks`` action chunks (``--ddpm-chunks``
@@ -54,6 +54,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--chunks", type=int, default=50, help="chunks per row of the DDIM samplers")
     parser.add_argument("--ddpm-chunks", type=int, default=20, help="chunks per DDPM-100 row (10x slower)")
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
+    names = [f"{scheduler}-{steps}" for scheduler, steps in SAMPLERS]
+    parser.add_argument("--samplers", nargs="+", default=names, choices=names)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--fps", type=float, default=10.0, help="control rate (Push-T: 10 Hz)")
     parser.add_argument("--output", type=Path, default=Path("outputs/latency/latency.json"))
@@ -62,7 +64,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--chunks and --ddpm-chunks must be >= 1, got {args.chunks} and {args.ddpm_chunks}")
     torch.set_num_threads(args.threads)
     rows = []
-    jobs = [(size, kind, ts, s) for size in args.sizes for kind, ts in POLICIES for s in SAMPLERS]
+    samplers = [s for s in SAMPLERS if f"{s[0]}-{s[1]}" in args.samplers]
+    jobs = [(size, kind, ts, s) for size in args.sizes for kind, ts in POLICIES for s in samplers]
     for size, kind, ts, (scheduler, steps) in tqdm(jobs, desc="policies x samplers"):
         dims, embed = SIZES[size]
         policy = make_policy(kind, dims, embed, "cpu", snn_timesteps=ts)

@@ -109,22 +109,23 @@ class FusedLIFFunction(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor):
         u_seq, s_seq, theta = ctx.saved_tensors
         tau = ctx.tau
-        surrogate = ctx.surrogate.derivative(u_seq - _channel_view(theta, u_seq.ndim))
-        not_fired = 1 - s_seq
+        theta = _channel_view(theta, u_seq.ndim)[0]
+        reduce_dims = [d for d in range(u_seq.ndim - 1) if d != 1]  # all but C of one step (N, C, L)
         grad_x = torch.empty_like(u_seq)
-        grad_s = torch.empty_like(u_seq)
+        grad_theta = u_seq.new_zeros(u_seq.shape[2]) if ctx.needs_input_grad[1] else None
+        # one timestep at a time, so that each step's slices stay in cache: whole-sequence passes
+        # over (T_S, N, C, L) tensors are memory-bound at the default width
         for t in range(u_seq.shape[0] - 1, -1, -1):
+            surrogate = ctx.surrogate.derivative(u_seq[t] - theta)
             if t == u_seq.shape[0] - 1:
-                grad_s[t] = grad_out[t]
-                torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
+                grad_s = grad_out[t]
             else:  # grad_x[t + 1] is dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
-                torch.addcmul(grad_out[t], u_seq[t], grad_x[t + 1], value=-tau, out=grad_s[t])
-                torch.mul(grad_s[t], surrogate[t], out=grad_x[t])
-                grad_x[t].addcmul_(not_fired[t], grad_x[t + 1], value=tau)
-        grad_theta = None
-        if ctx.needs_input_grad[1]:
-            reduce_dims = [d for d in range(u_seq.ndim) if d != 2]
-            grad_theta = -grad_s.mul_(surrogate).sum(dim=reduce_dims)  # grad_s is not needed after this
+                grad_s = torch.addcmul(grad_out[t], u_seq[t], grad_x[t + 1], value=-tau)
+            torch.mul(grad_s, surrogate, out=grad_x[t])  # dL/ds[t] * S'[t]
+            if grad_theta is not None:
+                grad_theta -= grad_x[t].sum(dim=reduce_dims)
+            if t < u_seq.shape[0] - 1:  # + (1 - s[t]) * tau * dL/du[t+1]
+                grad_x[t].add_(grad_x[t + 1], alpha=tau).addcmul_(s_seq[t], grad_x[t + 1], value=-tau)
         return grad_x, grad_theta, None, None
 
 
