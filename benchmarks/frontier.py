@@ -15,8 +15,8 @@ the int8 45 nm presets (``lerobot_sdp.energy``):
 * the ANN: the MACs of its U-Net x E_MAC, the same hooks counting them.
 
 ``eval`` rolls out the policies a run saved (``--save``) in gym-pusht with ``lerobot-eval``
-(``--episodes`` episodes at each of ``--env-seeds``, DDIM-10) and adds their coverage and success
-to the run's JSON (``closed_loop``, with its own provenance).
+(``--episodes`` episodes at each of ``--env-seeds``, each of ``--samplers``: DDIM-10 by default)
+and adds their coverage and success to the run's JSON (``closed_loop``, with its own provenance).
 
 ``plot`` draws the held-out generated-action MSE and the held-out denoising loss, and where the
 runs were evaluated the Push-T coverage and success, against energy per chunk (log axis), one
@@ -105,15 +105,16 @@ COLORS = {
 
 
 METRICS = {  # name -> (axis label, higher is better)
-    "action_mse": ("held-out generated-action MSE", False),
-    "held_out_loss": ("held-out denoising loss", False),
     "coverage": ("Push-T coverage (max reward), DDIM-10", True),
     "success": ("Push-T success rate, DDIM-10", True),
+    "action_mse": ("held-out generated-action MSE", False),
+    "held_out_loss": ("held-out denoising loss", False),
 }
 
 
-def closed_loop(path: Path, episodes: int, env_seeds: list[int]) -> None:
-    """``lerobot-eval`` each policy the run ``path`` saved, at each env seed, into ``path``'s results."""
+def closed_loop(path: Path, episodes: int, env_seeds: list[int], samplers: list[str]) -> None:
+    """``lerobot-eval`` each policy the run ``path`` saved, with each DDIM sampler (``"DDIM-10"``)
+    at each env seed, into ``path``'s results: ``closed_loop[sampler][env seed]``."""
     record = json.loads(path.read_text())
     folder = path.parent / path.stem
     bin_dir = Path(sys.executable).parent
@@ -121,41 +122,47 @@ def closed_loop(path: Path, episodes: int, env_seeds: list[int]) -> None:
         policy = folder / result["name"].replace(" ", "_")
         if not (policy / "config.json").is_file():
             raise FileNotFoundError(f"{policy}: no saved policy; run the frontier with --save first")
-        runs = result.setdefault("closed_loop", {})
-        for env_seed in env_seeds:
-            out = policy.with_name(policy.name + ".eval") / f"ddim10_seed{env_seed}"
-            if str(env_seed) in runs:
-                continue
-            command = [
-                str(bin_dir / "lerobot-eval"),
-                f"--policy.path={policy}",
-                "--env.type=pusht",
-                "--env.obs_type=environment_state_agent_pos",
-                f"--eval.n_episodes={episodes}",
-                f"--eval.batch_size={episodes}",
-                "--eval.use_async_envs=false",
-                f"--seed={env_seed}",
-                "--policy.noise_scheduler_type=DDIM",
-                "--policy.num_inference_steps=10",
-                f"--output_dir={out}",
-            ]
-            if not (out / "eval_info.json").is_file():  # else: this very command ran already
-                proc = subprocess.run(command, capture_output=True, text=True)
-                if proc.returncode:
-                    raise RuntimeError(f"lerobot-eval failed for {policy}:\n{proc.stderr[-3000:]}")
-            overall = json.loads((out / "eval_info.json").read_text())["overall"]
-            if overall["n_episodes"] != episodes:
-                raise ValueError(f"{out} holds {overall['n_episodes']} episodes, not {episodes}: remove it")
-            runs[str(env_seed)] = {
-                "coverage": overall["avg_max_reward"],
-                "success": overall["pc_success"] / 100,
-                "n_episodes": overall["n_episodes"],
-                "eval_s": overall["eval_s"],
-            }
-            print(f"{result['name']:<40} env seed {env_seed}: coverage {runs[str(env_seed)]['coverage']:.3f}, "
-                  f"success {overall['pc_success']:.0f}%")  # fmt: skip
-            record.setdefault("closed_loop_provenance", provenance())
-            path.write_text(json.dumps(record, indent=2, default=str))  # after every eval: resumable
+        for sampler in samplers:
+            steps = int(sampler.removeprefix("DDIM-"))
+            runs = result.setdefault("closed_loop", {}).setdefault(sampler, {})
+            for env_seed in env_seeds:
+                if str(env_seed) in runs:
+                    continue
+                out = policy.with_name(policy.name + ".eval") / f"ddim{steps}_seed{env_seed}"
+                command = [
+                    str(bin_dir / "lerobot-eval"),
+                    f"--policy.path={policy}",
+                    "--env.type=pusht",
+                    "--env.obs_type=environment_state_agent_pos",
+                    f"--eval.n_episodes={episodes}",
+                    f"--eval.batch_size={episodes}",
+                    "--eval.use_async_envs=false",
+                    f"--seed={env_seed}",
+                    "--policy.noise_scheduler_type=DDIM",
+                    f"--policy.num_inference_steps={steps}",
+                    f"--output_dir={out}",
+                ]
+                if not (out / "eval_info.json").is_file():  # else: this very command ran already
+                    proc = subprocess.run(command, capture_output=True, text=True)
+                    if proc.returncode:
+                        raise RuntimeError(f"lerobot-eval failed for {policy}:\n{proc.stderr[-3000:]}")
+                overall = json.loads((out / "eval_info.json").read_text())["overall"]
+                if overall["n_episodes"] != episodes:
+                    raise ValueError(
+                        f"{out} holds {overall['n_episodes']} episodes, not {episodes}: remove it"
+                    )
+                runs[str(env_seed)] = {
+                    "coverage": overall["avg_max_reward"],
+                    "success": overall["pc_success"] / 100,
+                    "n_episodes": overall["n_episodes"],
+                    "eval_s": overall["eval_s"],
+                }
+                print(
+                    f"{result['name']:<40} {sampler} env seed {env_seed}: coverage "
+                    f"{overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}%"
+                )
+                record.setdefault("closed_loop_provenance", provenance())
+                path.write_text(json.dumps(record, indent=2, default=str))  # after every eval: resumable
 
 
 def summarize(paths: list[Path]) -> list[dict]:
@@ -181,11 +188,16 @@ def summarize(paths: list[Path]) -> list[dict]:
             "mean_firing_rate": sum(rates) / len(rates) if rates else None,
         }
         for run in runs:  # closed-loop scores: the mean over env seeds, one value per training seed
-            for metric in ("coverage", "success"):
-                evals = [e[metric] for e in run.get("closed_loop", {}).values()]
-                if evals:
-                    run[metric] = sum(evals) / len(evals)
-                    summary[f"{metric}_episodes"] = sum(e["n_episodes"] for e in run["closed_loop"].values())
+            evals = list(run.get("closed_loop", {}).get(f"DDIM-{CHUNK_STEPS}", {}).values())
+            for metric in ("coverage", "success") if evals else ():
+                run[metric] = sum(e[metric] for e in evals) / len(evals)
+        episodes = [
+            e["n_episodes"]
+            for run in runs
+            for e in run.get("closed_loop", {}).get(f"DDIM-{CHUNK_STEPS}", {}).values()
+        ]
+        if episodes:
+            summary["closed_loop_episodes"] = sum(episodes)
         for metric in METRICS:
             values = [run[metric] for run in runs if metric in run]
             if len(values) < len(runs):
@@ -269,11 +281,14 @@ def main(argv: list[str] | None = None) -> None:
         parser.add_argument("results", nargs="+", type=Path, help="JSON files of runs made with --save")
         parser.add_argument("--episodes", type=int, default=50, help="episodes per env seed")
         parser.add_argument("--env-seeds", type=int, nargs="+", default=[1000, 2000])
+        parser.add_argument(
+            "--samplers", nargs="+", default=["DDIM-10"], choices=["DDIM-10", "DDIM-4", "DDIM-2"]
+        )
         args = parser.parse_args(argv[1:])
         if args.episodes < 1:
             parser.error(f"--episodes must be >= 1, got {args.episodes}")
         for path in args.results:
-            closed_loop(path, args.episodes, args.env_seeds)
+            closed_loop(path, args.episodes, args.env_seeds, args.samplers)
         return
     if argv[:1] == ["plot"]:
         import argparse
