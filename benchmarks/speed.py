@@ -2,6 +2,7 @@
 
     python -m benchmarks.speed                      # full table, writes outputs/speed/speed.json
     python -m benchmarks.speed --quick              # small size, fewer repeats (a smoke run)
+    python -m benchmarks.speed --sizes default --timesteps 4   # one size, SDP at T_S = 4 only
 
 For each U-Net size (the Push-T default (256, 512, 1024) and (64, 128, 256)) it times, on the
 same machine and in the same process, with medians over repeats:
@@ -264,6 +265,8 @@ def main():
     parser.add_argument("--ddpm-repeats", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
+    parser.add_argument("--timesteps", type=int, nargs="+", default=[1, 2, 4, 8], help="SDP's T_S values")
     parser.add_argument(
         "--memory-only",
         action="store_true",
@@ -274,7 +277,7 @@ def main():
     if args.threads:
         torch.set_num_threads(args.threads)
     sizes, timesteps, repeats = (
-        (["small"], [1, 4], 3) if args.quick else (["default", "small"], [1, 2, 4, 8], args.repeats)
+        (["small"], [1, 4], 3) if args.quick else (args.sizes, args.timesteps, args.repeats)
     )
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     rows, memory = [], []

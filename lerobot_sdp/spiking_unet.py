@@ -36,23 +36,26 @@ def unfold_time(x: Tensor, t: int) -> Tensor:
 
 
 class Conv1d(nn.Conv1d):
-    """``nn.Conv1d`` that, without autograd, runs as one matrix product over unfolded windows.
+    """``nn.Conv1d`` that, without autograd and on a small input, runs as one matrix product over
+    unfolded windows.
 
     With T_S folded into the batch, a batch-1 action chunk reaches each conv as T_S short
-    sequences (length 4 to 16 here). For those, reading the weight once in a GEMM (im2col) is
-    up to twice as fast on a CPU as the library convolution, which is tuned for long inputs;
-    with autograd on (training) the library convolution runs. Same parameters, same state dict.
+    sequences (length 4 to 16 here). There the time goes to reading the weight, and one GEMM
+    over the unfolded windows (im2col), which reads it once, is up to twice as fast on a CPU as
+    the library convolution. On larger inputs (a batch of envs, training) unfolding costs more
+    than it saves, so the GEMM runs only where the weight outweighs the input windows at least
+    twice (C_out * k >= 2 * rows) and autograd is off. Same parameters, same state dict.
     """
 
     def forward(self, x: Tensor) -> Tensor:
         if torch.is_grad_enabled() or self.groups != 1 or isinstance(self.padding, str):
             return super().forward(x)
         (k,), (stride,), (pad,), (dilation,) = self.kernel_size, self.stride, self.padding, self.dilation
-        if dilation != 1 or self.padding_mode != "zeros":
+        n, c, length = x.shape
+        length = (length + 2 * pad - k) // stride + 1
+        if dilation != 1 or self.padding_mode != "zeros" or self.out_channels * k < 2 * n * length:
             return super().forward(x)
-        n, c, _ = x.shape
         windows = F.pad(x, (pad, pad)).unfold(2, k, stride)  # (N, C, L_out, k)
-        length = windows.shape[2]
         windows = windows.permute(0, 2, 1, 3).reshape(n * length, c * k)
         weight = self.weight.view(self.out_channels, c * k)
         out = windows @ weight.t() if self.bias is None else torch.addmm(self.bias, windows, weight.t())

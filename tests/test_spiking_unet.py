@@ -49,20 +49,28 @@ def _is_binary(t):
         (dict(kernel_size=5, padding=2, bias=False), 8),
     ],
 )
-def test_conv1d_without_autograd_matches_the_library_convolution(kwargs, length):
+def test_conv1d_without_autograd_matches_the_library_convolution(kwargs, length, monkeypatch):
+    """A batch-1 chunk's T_S rows take the GEMM; a batch of envs and training the library conv."""
     torch.manual_seed(0)
-    conv = Conv1d(6, 10, **kwargs)
-    reference = nn.Conv1d(6, 10, **kwargs)
+    conv = Conv1d(6, 64, **kwargs)
+    reference = nn.Conv1d(6, 64, **kwargs)
     reference.load_state_dict(conv.state_dict())
-    for x in (torch.randn(4, 6, length), (torch.rand(4, 6, length) > 0.7).float()):
-        with torch.no_grad():
-            fast = conv(x)
-            expected = reference(x)
-        assert fast.shape == expected.shape
-        torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-5)
-        with_grad = conv(x.requires_grad_())  # the library path, differentiable
-        assert with_grad.requires_grad
-        torch.testing.assert_close(with_grad.detach(), expected)
+    library_calls = []
+    library = nn.Conv1d.forward
+    monkeypatch.setattr(
+        nn.Conv1d, "forward", lambda self, x: library_calls.append(x.shape[0]) or library(self, x)
+    )
+    for batch in (4, 64):  # T_S = 4 x 1 env: the GEMM; 4 x 16 envs: the library convolution
+        for x in (torch.randn(batch, 6, length), (torch.rand(batch, 6, length) > 0.7).float()):
+            with torch.no_grad():
+                fast = conv(x)
+                expected = library(reference, x)
+            assert fast.shape == expected.shape
+            torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-5)
+            with_grad = conv(x.requires_grad_())  # the library path, differentiable
+            assert with_grad.requires_grad
+            torch.testing.assert_close(with_grad.detach(), expected)
+    assert library_calls == [4, 4, 64, 64, 64, 64]  # with grad at batch 4; every call at batch 64
 
 
 def test_output_shape_matches_ann_unet():
