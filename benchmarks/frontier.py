@@ -254,7 +254,8 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
                     x, y = r["energy_uJ_per_chunk"][preset], r[metric]
                     lo, hi = r[f"{metric}_range"]
                     ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="o", color=color, ms=5, capsize=2)
-                    offset = (4, 3 - 8 * (i % 3))  # points of one family often sit at one energy
+                    # points of one family often sit at one energy; SDP's sit by the ANN's: below them
+                    offset = (4, (3 if fam.startswith("ANN") else -11) - 8 * (i % 3))
                     ax.annotate(
                         label(r["name"]), (x, y), fontsize=6, xytext=offset, textcoords="offset points"
                     )
