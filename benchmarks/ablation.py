@@ -126,6 +126,7 @@ def load_split(meta: LeRobotDatasetMetadata, config, episodes: list[int]) -> dic
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
+KEYS = ("observation.state", "observation.environment_state", "action")  # the keypoint features
 DATA = {}  # filled before the worker processes fork, so they share it instead of receiving copies
 
 
@@ -305,11 +306,7 @@ def main(
 
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     features = dataset_to_policy_features(meta.features)
-    features = {
-        k: f
-        for k, f in features.items()
-        if k in ("observation.state", "observation.environment_state", "action")
-    }
+    features = {k: f for k, f in features.items() if k in KEYS}
     reference = make_config("sdp", features, args, {})
     train = load_split(meta, reference, list(range(0, 196)))
     held_out = load_split(meta, reference, list(range(196, meta.total_episodes)))

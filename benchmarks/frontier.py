@@ -63,21 +63,30 @@ def denoiser_energy(policy, config, held_out: dict) -> dict:
         torch.manual_seed(0)
         report = measure_energy(policy, [obs], progress=False)
         sops, macs, rate = report.sops, report.snn_float_macs, report.totals()["mean_firing_rate"]
+        condition = report.condition_macs_per_chunk
     else:
         unet = policy.diffusion.unet
         cond_dim = unet.down_modules[0][0].cond_encoder[-1].in_features - config.diffusion_step_embed_dim
-        sops, macs, rate = 0.0, sum(r.macs for r in count_ann_twin(config, cond_dim)), None
-    energy = {
-        preset: CHUNK_STEPS
-        * (ENERGY_PRESETS_PJ[preset][0] * sops + ENERGY_PRESETS_PJ[preset][1] * macs)
-        * 1e-6
-        for preset in PRICING
-    }
+        rows, condition = count_ann_twin(config, cond_dim)
+        sops, macs, rate = 0.0, sum(r.macs for r in rows), None
     return {
         "sops_per_step": sops,
         "float_macs_per_step": macs,
+        "condition_macs_per_chunk": condition,
         "mean_firing_rate": rate,
-        "energy_uJ_per_chunk": energy,
+        "energy_uJ_per_chunk": chunk_energy(sops, macs, condition),
+    }
+
+
+def chunk_energy(sops: float, macs: float, condition_macs: float) -> dict[str, float]:
+    """uJ per chunk of ``CHUNK_STEPS`` denoising steps and one pass of the condition, at each pricing."""
+    return {
+        preset: (
+            CHUNK_STEPS * (ENERGY_PRESETS_PJ[preset][0] * sops + ENERGY_PRESETS_PJ[preset][1] * macs)
+            + ENERGY_PRESETS_PJ[preset][1] * condition_macs
+        )
+        * 1e-6
+        for preset in PRICING
     }
 
 
@@ -163,6 +172,45 @@ def closed_loop(path: Path, episodes: int, env_seeds: list[int], samplers: list[
                 )
                 record.setdefault("closed_loop_provenance", provenance())
                 path.write_text(json.dumps(record, indent=2, default=str))  # after every eval: resumable
+
+
+def reprice(path: Path, root: str) -> None:
+    """Price the run ``path`` with this code's energy model, in place (``energy_provenance``).
+
+    Float MACs and the condition's MACs follow from the architecture, so they are counted again
+    on an untrained policy of each variant's config; the SOPs stay those measured on the trained
+    policy. A first reprice keeps the pricing it replaces, which charged the condition's maps at
+    every denoising step, as ``energy_uJ_per_chunk_condition_every_step``.
+    """
+    import argparse
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    record = json.loads(path.read_text())
+    setup = argparse.Namespace(**record["setup"])
+    meta = LeRobotDatasetMetadata(setup.repo_id, root=root)
+    features = {k: f for k, f in dataset_to_policy_features(meta.features).items() if k in ablation.KEYS}
+    for r in record["results"]:
+        config = ablation.make_config(r["policy"], features, setup, r["overrides"])
+        policy = (SpikingDiffusionPolicy if r["policy"] == "sdp" else DiffusionPolicy)(config)
+        g = torch.Generator().manual_seed(0)
+        observations = {
+            k: torch.rand(ENERGY_SAMPLES, config.n_obs_steps, *f.shape, generator=g) * 2 - 1
+            for k, f in config.input_features.items()
+        }
+        counts = denoiser_energy(policy, config, observations)
+        if "condition_macs_per_chunk" not in r:
+            r["energy_uJ_per_chunk_condition_every_step"] = r["energy_uJ_per_chunk"]
+        r["float_macs_per_step"] = counts["float_macs_per_step"]
+        r["condition_macs_per_chunk"] = counts["condition_macs_per_chunk"]
+        r["energy_uJ_per_chunk"] = chunk_energy(
+            r["sops_per_step"], r["float_macs_per_step"], r["condition_macs_per_chunk"]
+        )
+        print(f"{path.name} {r['name']}: {r['energy_uJ_per_chunk']}")
+    record["energy_provenance"] = provenance()
+    path.write_text(json.dumps(record, indent=2, default=str))
 
 
 def summarize(paths: list[Path]) -> list[dict]:
@@ -290,6 +338,16 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"--episodes must be >= 1, got {args.episodes}")
         for path in args.results:
             closed_loop(path, args.episodes, args.env_seeds, args.samplers)
+        return
+    if argv[:1] == ["reprice"]:
+        import argparse
+
+        parser = argparse.ArgumentParser(prog="python -m benchmarks.frontier reprice")
+        parser.add_argument("results", nargs="+", type=Path, help="JSON files written by this script")
+        parser.add_argument("--dataset.root", dest="root", required=True, help="for the features")
+        args = parser.parse_args(argv[1:])
+        for path in args.results:
+            reprice(path, args.root)
         return
     if argv[:1] == ["plot"]:
         import argparse

@@ -16,7 +16,8 @@ same machine and in the same process, with medians over repeats:
 for the ANN, for SDP at T_S in {1, 2, 4, 8}, and for SDP at T_S = 4 without its three levers
 (policy ``sdp_no_levers``: ``threshold_stagger=0``, ``norm_over_time=False``,
 ``condition_skip=False``), and reports ratios to the ANN. It also times the
-plain (unfused, per-step autograd) LIF against the fused one, and the cost of the spiking
+plain (unfused, per-step autograd) LIF against the fused one (training steps in alternation,
+so that drift in the machine's speed falls on both), and the cost of the spiking
 diagnostics that ``forward`` returns for ``lerobot-train``'s log. Runs on CUDA too when present.
 """
 
@@ -161,6 +162,28 @@ def set_lif_fused(policy, fused: bool):
             m.fused = fused
 
 
+def time_fused_and_plain_train_steps(policy, batch, repeats, device) -> tuple[float, float]:
+    """Median training step with the fused and with the plain LIF, taken in alternation (one
+    optimizer), so that drift in the machine's speed falls on both alike."""
+    policy.train()
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
+    times = {True: [], False: []}
+    for i in range(repeats + 1):  # the first round warms both up
+        for fused in (True, False):
+            set_lif_fused(policy, fused)
+            sync(device)
+            t0 = time.perf_counter()
+            loss, _ = policy.forward(batch)
+            loss.backward()
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            sync(device)
+            if i:
+                times[fused].append(time.perf_counter() - t0)
+    set_lif_fused(policy, True)
+    return statistics.median(times[True]), statistics.median(times[False])
+
+
 def forward_without_diagnostics(policy):
     """The plain DiffusionPolicy loss with LIF rate recording off: what diagnostics cost is the difference."""
 
@@ -200,8 +223,9 @@ def run(device, sizes, timesteps, repeats, ddpm_repeats, batch_size):
                 row["train_step_no_diagnostics_s"] = time_train_step(
                     policy, batch, repeats, 1, device, forward_without_diagnostics(policy)
                 )
+                fused, plain = time_fused_and_plain_train_steps(policy, batch, repeats, device)
+                row["train_step_fused_lif_s"], row["train_step_plain_lif_s"] = fused, plain
                 set_lif_fused(policy, False)
-                row["train_step_plain_lif_s"] = time_train_step(policy, batch, repeats, 1, device)
                 row["chunk_ddim10_plain_lif_s"] = time_chunk(policy, "DDIM", 10, repeats, 1, device)
                 set_lif_fused(policy, True)
             rows.append(row)
@@ -251,7 +275,7 @@ def table(rows) -> str:
         if "train_step_plain_lif_s" in r:
             lines.append(
                 f"{r['device']} {r['size']} T_S=4: plain LIF train {r['train_step_plain_lif_s']:.3f} s "
-                f"(fused {r['train_step_s']:.3f} s), plain LIF DDIM-10 {r['chunk_ddim10_plain_lif_s']:.4f} s "
+                f"(fused {r['train_step_fused_lif_s']:.3f} s, in alternation), plain LIF DDIM-10 {r['chunk_ddim10_plain_lif_s']:.4f} s "
                 f"(fused {r['chunk_ddim10_s']:.4f} s); diagnostics cost "
                 f"{100 * (r['train_step_s'] / r['train_step_no_diagnostics_s'] - 1):+.1f}% of a training step"
             )

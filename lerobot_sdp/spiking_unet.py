@@ -9,8 +9,8 @@
 Every tensor passed between blocks, skip connections included, is binary {0, 1} of shape
 (T_S, B, C, L). Inside a block, T_S is folded into the batch for the convs and FiLM, and for
 the GroupNorms unless ``norm_over_time``; only the LIF membrane update walks over T_S. The
-diffusion-step + observation condition is float: it is embedded once per call and broadcast
-over T_S.
+diffusion-step + observation condition is float and broadcast over T_S. Without autograd its
+linear maps are not recomputed at every denoising step (:meth:`SpikingConditionalUnet1d.condition`).
 
 Residuals follow the paper's Fig. 3(c): the sum is taken on float conv outputs before the
 LIF node, never on two spike tensors (Fig. 3(b), which would give ternary values).
@@ -148,12 +148,12 @@ class SpikingConditionalResidualBlock1d(nn.Module):
         )
         self.lif_out = make_lif(out_channels, config)
 
-    def forward(self, spikes: Tensor, cond: Tensor) -> Tensor:
-        """spikes (T, B, C_in, L), cond (B, cond_dim) -> spikes (T, B, C_out, L)."""
+    def forward(self, spikes: Tensor, film: Tensor) -> Tensor:
+        """spikes (T, B, C_in, L), film = ``self.film(cond)`` (B, 2C, or C without scale) -> spikes (T, B, C_out, L)."""
         t = spikes.shape[0]
         x = fold_time(spikes)
         h = self.norm1(unfold_time(self.conv1(x), t))
-        film = self.film(cond).unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
+        film = film.unsqueeze(-1)  # (B, C or 2C, 1), shared by all T_S
         if self.use_film_scale_modulation:
             scale, bias = film.chunk(2, dim=1)
             h = torch.addcmul(bias, h, scale)  # scale * h + bias
@@ -209,13 +209,14 @@ class TemporalDecodingBlock(nn.Module):
             nn.init.zeros_(self.condition_skip.weight)
             nn.init.zeros_(self.condition_skip.bias)
 
-    def forward(self, spikes: Tensor, cond: Tensor | None = None) -> Tensor:
+    def forward(self, spikes: Tensor, skip: Tensor | None = None) -> Tensor:
+        """spikes (T, B, C0, H), skip = ``self.condition_skip(cond)`` (B, A * H) or None -> (B, A, H)."""
         t = spikes.shape[0]
         per_step = unfold_time(self.conv(fold_time(spikes)), t)
         out = torch.einsum("t,tbal->bal", self.timestep_weights, per_step)
         if self.condition_skip is None:
             return out
-        return out + self.condition_skip(cond).view(out.shape[0], out.shape[1], -1)
+        return out + skip.view(out.shape[0], out.shape[1], -1)
 
 
 class SpikingConditionalUnet1d(nn.Module):
@@ -278,18 +279,80 @@ class SpikingConditionalUnet1d(nn.Module):
             config.horizon,
         )
 
+        # every Linear that reads the condition, with its consumer and whether Mish comes first
+        self._condition_maps = [
+            (m, m.film[1], True) for m in self.modules() if isinstance(m, SpikingConditionalResidualBlock1d)
+        ]
+        if self.decoder.condition_skip is not None:
+            self._condition_maps.append((self.decoder, self.decoder.condition_skip, False))
+        self._step_table = None  # (weights key, per-map table over diffusion timesteps)
+        self._observation_terms = None  # (global_cond, its version, weights key, per-map terms)
+
+    def condition(self, timestep: Tensor, global_cond: Tensor | None) -> dict[nn.Module, Tensor]:
+        """Each residual block's FiLM input and the condition skip, (B, out) each, by consumer.
+
+        Each is a Linear of c = [e(k), o] (Mish(c) for FiLM), e(k) the diffusion-step embedding
+        and o the observation feature. With autograd on, it is computed so. Without, it is
+        split by the Linear's columns (Mish acts elementwise): W_e e(k) + b is read from a table
+        over all diffusion timesteps k, built once per set of weights, and W_o o is computed
+        once per observation, so once per action chunk rather than at each of its denoising
+        steps. Same values up to float rounding; the step MLP and W_e cost nothing per chunk.
+        """
+        if torch.is_grad_enabled():
+            cond = self.diffusion_step_encoder(timestep)
+            if global_cond is not None:
+                cond = torch.cat([cond, global_cond], dim=-1)
+            return {
+                user: linear(F.mish(cond) if mish else cond) for user, linear, mish in self._condition_maps
+            }
+        embed_dim = self.config.diffusion_step_embed_dim
+        key = tuple((p.data_ptr(), p._version) for p in self._condition_parameters())
+        if self._step_table is None or self._step_table[0] != key:
+            k = torch.arange(self.config.num_train_timesteps, device=timestep.device)
+            e = self.diffusion_step_encoder(k)
+            table = [
+                F.linear(F.mish(e) if mish else e, linear.weight[:, :embed_dim], linear.bias)
+                for _, linear, mish in self._condition_maps
+            ]
+            self._step_table = (key, table)
+        terms = [row[timestep] for row in self._step_table[1]]
+        if global_cond is None:
+            return {user: term for (user, _, _), term in zip(self._condition_maps, terms, strict=True)}
+        # an observation is known by identity: LeRobot's sampler passes the same tensor at every step
+        version = None if global_cond.is_inference() else global_cond._version
+        cached = self._observation_terms
+        if cached is None or cached[0] is not global_cond or cached[1:3] != (version, key):
+            observation = [
+                F.linear(F.mish(global_cond) if mish else global_cond, linear.weight[:, embed_dim:])
+                for _, linear, mish in self._condition_maps
+            ]
+            self._observation_terms = cached = (global_cond, version, key, observation)
+        return {
+            user: term + obs
+            for (user, _, _), term, obs in zip(self._condition_maps, terms, cached[3], strict=True)
+        }
+
+    def _condition_parameters(self) -> list[Tensor]:
+        return [*self.diffusion_step_encoder.parameters()] + [
+            p for _, linear, _ in self._condition_maps for p in linear.parameters()
+        ]
+
+    def observation_condition_macs(self) -> int:
+        """MACs per sample of the condition's observation columns W_o o: one pass per action chunk."""
+        return self.global_cond_dim * sum(linear.out_features for _, linear, _ in self._condition_maps)
+
     def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
         """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim)."""
-        cond = self.diffusion_step_encoder(torch.as_tensor(timestep, device=x.device).expand(x.shape[0]))
-        if global_cond is not None:
-            cond = torch.cat([cond, global_cond], dim=-1)
+        timestep = torch.as_tensor(timestep, device=x.device).expand(x.shape[0])
+        condition = self.condition(timestep, global_cond)
 
         # gradient_checkpointing, as LeRobot's U-Net: each residual block keeps only its input
         # spikes and recomputes its currents, spikes and membrane potentials in backward.
         use_gc = self.config.gradient_checkpointing and self.training and torch.is_grad_enabled()
 
         def block(resnet, spikes):
-            return checkpoint(resnet, spikes, cond, use_reentrant=False) if use_gc else resnet(spikes, cond)
+            film = condition[resnet]
+            return checkpoint(resnet, spikes, film, use_reentrant=False) if use_gc else resnet(spikes, film)
 
         spikes = self.encoder(x.transpose(1, 2))
         skips = []
@@ -302,7 +365,7 @@ class SpikingConditionalUnet1d(nn.Module):
         for resnet, resnet2, upsample in self.up_modules:
             spikes = torch.cat([spikes, skips.pop()], dim=2)
             spikes = upsample(block(resnet2, block(resnet, spikes)))
-        return self.decoder(self.final_conv(spikes), cond).transpose(1, 2)
+        return self.decoder(self.final_conv(spikes), condition.get(self.decoder)).transpose(1, 2)
 
     def lif_nodes(self) -> list[tuple[str, LIFNode]]:
         """Every LIF layer with its qualified name, in forward order."""

@@ -104,14 +104,19 @@ def test_spike_accumulates_match_a_spike_by_spike_count(layer):
 
 
 def test_ann_twin_macs_are_counted_from_lerobot_unet():
+    """Every conv of LeRobot's U-Net per step; its condition priced as SDP's: the FiLM encoders'
+    observation columns once per chunk, the step MLP and step columns not at all."""
     cfg = small_config()
-    rows = {r.name: r for r in count_ann_twin(cfg, global_cond_dim=36)}
+    rows, condition_per_chunk = count_ann_twin(cfg, global_cond_dim=36)
+    rows = {r.name: r for r in rows}
     assert all(r.kind == "float" and r.sops == 0 for r in rows.values())
     # final 1x1 conv: action_dim * horizon * C0 = 2 * 16 * 32
     assert rows["final_conv.1"].macs == 2 * 16 * 32
     ann = DiffusionConditionalUnet1d(cfg, global_cond_dim=36)
-    n_counted = sum(isinstance(m, (nn.Conv1d, nn.ConvTranspose1d, nn.Linear)) for m in ann.modules())
-    assert len(rows) == n_counted
+    convs = [m for m in ann.modules() if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d))]
+    assert len(rows) == len(convs) and not any("encoder" in name for name in rows)
+    film_outputs = [m.out_features for n, m in ann.named_modules() if n.endswith("cond_encoder.1")]
+    assert len(film_outputs) == 12 and condition_per_chunk == 36 * sum(film_outputs)
 
 
 def _policy(**overrides):
@@ -138,7 +143,7 @@ def test_measured_firing_rates_lie_in_unit_interval_and_energy_follows_eq12_13()
         assert len(r.firing_rate_per_timestep) == 4
     assert any(r.firing_rate > 0 for r in spike_rows)
     float_rows = {r.name for r in report.snn_layers if r.kind == "float"}
-    assert "encoder.conv" in float_rows and any(".film." in n for n in float_rows)
+    assert float_rows == {"encoder.conv"}  # the condition's maps run once per chunk, not per step
     assert report.n_samples == 6
     assert set(report.thresholds) == {n for n, _ in policy.spiking_unet.lif_nodes()}
 
@@ -166,6 +171,8 @@ def test_energy_matches_counts_made_another_way():
             layer.forward(args[0])  # forward, not __call__: no hooks, no recursion
         float_macs[0] += flops.get_total_flops() / 2
 
+    with torch.no_grad():  # the condition's timestep table, built once per set of weights
+        unet.condition(torch.zeros(1, dtype=torch.long), None)
     handles = []
     for m in unet.modules():
         if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and m is not unet.encoder.conv:
@@ -179,19 +186,31 @@ def test_energy_matches_counts_made_another_way():
     assert report.sops == pytest.approx(sops[0] / calls)
     assert report.snn_float_macs == pytest.approx(float_macs[0] / calls)
 
+    # the ANN per step: every FLOP of LeRobot's U-Net but its Linears (step MLP, FiLM encoders)
     ann = DiffusionConditionalUnet1d(policy.config, global_cond_dim=36)
     with FlopCounterMode(display=False) as flops:
         ann(torch.randn(1, 16, 2), torch.zeros(1, dtype=torch.long), torch.zeros(1, 36))
-    assert report.ann_macs == pytest.approx(flops.get_total_flops() / 2)
+    linears = [m for m in ann.modules() if isinstance(m, nn.Linear)]
+    ann_step_macs = flops.get_total_flops() / 2 - sum(m.in_features * m.out_features for m in linears)
+    assert report.ann_macs == pytest.approx(ann_step_macs)
 
     e_ac, e_mac = ENERGY_PRESETS_PJ["fp32-45nm"]
     e_snn = (e_ac * sops[0] + e_mac * float_macs[0]) / calls * 1e-6
-    e_ann = e_mac * flops.get_total_flops() / 2 * 1e-6
+    e_ann = e_mac * ann_step_macs * 1e-6
     step = report.totals()["per_denoising_step"]
     assert step["energy_snn_uJ"] == pytest.approx(e_snn) and step["energy_ann_uJ"] == pytest.approx(e_ann)
     assert step["reduction_pct"] == pytest.approx(100 * (1 - e_snn / e_ann))
+    # once per chunk, the observation's 36 columns of every Linear that reads the condition
+    snn_condition = 36 * sum(
+        m.out_features
+        for n, m in unet.named_modules()
+        if isinstance(m, nn.Linear) and not n.startswith("diffusion_step_encoder")
+    )
+    ann_condition = 36 * sum(m.out_features for m in linears[2:])  # all but the step MLP's two
     chunk = report.totals()["per_action_chunk"]
-    assert chunk["energy_snn_uJ"] == pytest.approx(3 * e_snn)  # num_inference_steps = 3, no image encoder
+    # num_inference_steps = 3, no image encoder
+    assert chunk["energy_snn_uJ"] == pytest.approx(3 * e_snn + e_mac * snn_condition * 1e-6)
+    assert chunk["energy_ann_uJ"] == pytest.approx(3 * e_ann + e_mac * ann_condition * 1e-6)
 
 
 def test_silent_network_has_no_sops_downstream():
@@ -247,18 +266,18 @@ def test_image_encoder_share_is_resnet18s_macs():
     e_enc = ENERGY_PRESETS_PJ["fp32-45nm"][1] * report.encoder_macs_per_chunk * 1e-6
     assert chunk["observation_encoder_uJ"] == pytest.approx(e_enc)
     assert chunk["energy_snn_uJ"] == pytest.approx(
-        2 * report.totals()["per_denoising_step"]["energy_snn_uJ"] + e_enc
+        2 * report.totals()["per_denoising_step"]["energy_snn_uJ"] + e_enc + chunk["condition_snn_uJ"]
     )
     assert chunk["reduction_pct"] < report.totals()["per_denoising_step"]["reduction_pct"]
 
 
-def test_the_condition_skip_is_counted_as_float_macs():
+def test_the_condition_skip_is_counted_once_per_chunk():
+    """Its observation columns (36 x 16 x 2 MACs) join the chunk's condition; its step columns are a table."""
+    without = measure_energy(_policy(condition_skip=False), _obs_batches(), progress=False)
     policy = _policy(condition_skip=True)
     report = measure_energy(policy, _obs_batches(), progress=False)
-    rows = {r.name: r for r in report.snn_layers}
-    skip = policy.spiking_unet.decoder.condition_skip
-    assert rows["decoder.condition_skip"].kind == "float"
-    assert rows["decoder.condition_skip"].macs == skip.in_features * skip.out_features == (32 + 36) * 16 * 2
+    assert "decoder.condition_skip" not in {r.name for r in report.snn_layers}
+    assert report.condition_macs_per_chunk - without.condition_macs_per_chunk == 36 * 16 * 2
 
 
 @pytest.mark.parametrize(

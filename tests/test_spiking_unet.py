@@ -137,10 +137,10 @@ def test_film_is_chi_et_al_scale_times_h_plus_bias():
     with torch.no_grad():
         linear.weight.zero_()
         linear.bias.copy_(torch.cat([torch.zeros(32), bias]))
-        block(spikes, torch.randn(3, 8))
+        block(spikes, block.film(torch.randn(3, 8)))
         assert torch.allclose(seen[-1], bias.view(1, 1, 32, 1).expand_as(seen[-1]))
         linear.bias.copy_(torch.cat([torch.ones(32), torch.zeros(32)]))
-        block(spikes, torch.randn(3, 8))
+        block(spikes, block.film(torch.randn(3, 8)))
         h = block.norm1(block.conv1(spikes.flatten(0, 1)).view(4, 3, 32, 12))
         assert torch.allclose(seen[-1], h, atol=1e-6)
 
@@ -302,6 +302,43 @@ def test_gradient_checkpointing_gives_the_same_gradients_with_less_saved():
     unet.eval()
     with torch.no_grad():
         torch.testing.assert_close(unet(x, t, cond), out.detach())
+
+
+def test_the_condition_without_autograd_is_a_timestep_table_plus_one_term_per_observation():
+    """Without autograd each FiLM input and the condition skip are read from a table over the
+    diffusion timesteps plus an observation term computed once per observation tensor: the same
+    values as the Linears of the step embedding and observation give, before and after the
+    weights change, for each new observation, and no condition Linear runs per denoising step."""
+    unet, _ = _unet(condition_skip=True)
+    with torch.no_grad():
+        unet.decoder.condition_skip.weight.normal_()  # zero-initialised: give it values to check
+    x, t, cond = _inputs(batch=3)
+    linear_calls = []
+    for m in unet.modules():
+        if isinstance(m, nn.Linear):
+            m.register_forward_hook(lambda *_: linear_calls.append(1))
+
+    def assert_cache_matches(timestep, obs):
+        direct = unet.condition(timestep, obs)  # autograd on: the Linears of [e(k), o]
+        with torch.no_grad():
+            cached = unet.condition(timestep, obs)
+            out = unet(x, timestep, obs)
+        assert set(cached) == set(direct) and len(cached) == 13  # 12 residual blocks and the skip
+        for user in direct:
+            torch.testing.assert_close(cached[user], direct[user].detach())
+        torch.testing.assert_close(out, unet(x, timestep, obs).detach())
+
+    assert_cache_matches(t, cond)
+    with torch.no_grad():  # the next denoising steps of the same chunk: no Linear runs
+        linear_calls.clear()
+        for k in (99, 50, 0):
+            unet(x, torch.full((3,), k), cond)
+        assert linear_calls == []
+    assert_cache_matches(torch.full((3,), 7), cond + 1.0)  # another observation
+    with torch.no_grad():  # weights changed in place (an optimizer step, a loaded state dict)
+        for p in unet.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    assert_cache_matches(t, cond)
 
 
 def test_condition_skip_starts_at_zero_then_adds_a_linear_map_of_the_condition_per_step_and_action():

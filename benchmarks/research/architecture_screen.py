@@ -48,12 +48,12 @@ SCREEN = {
 def block_forward(one_plus_scale: bool, ann_block: bool):
     """SpikingConditionalResidualBlock1d.forward with the FiLM form and activation placement chosen."""
 
-    def forward(self, spikes, cond):
+    def forward(self, spikes, film):
         t = spikes.shape[0]
         x = spiking_unet.fold_time(spikes)
         h = self.norm1(self.conv1(x))
         h = spiking_unet.unfold_time(Mish(h) if ann_block else h, t)
-        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        scale, bias = film.unsqueeze(-1).chunk(2, dim=1)
         h = (1 + scale) * h + bias if one_plus_scale else scale * h + bias
         h = self.norm2(self.conv2(spiking_unet.fold_time(h if ann_block else self.lif1(h))))
         if ann_block:  # LeRobot's order: activation, then the residual sum, no activation after it

@@ -10,8 +10,13 @@ record the dense multiply-accumulate count of one pass (MACs) and the input:
   (reported per SNN timestep too), is the same count except at the borders, where it
   charges zero padding at the rate psi; on Push-T's 16-step horizon, 4 steps deep in the
   U-Net, that is up to 30% of a kernel-5 layer's taps;
-* input is float (the encoding conv, the diffusion-step MLP, the FiLM linears, the
-  condition skip): MACs.
+* input is float (the encoding conv): MACs.
+
+The condition's linear maps (the diffusion-step MLP, the FiLM linears, the condition skip) do
+not run per denoising step: SDP reads their diffusion-step part from a table and computes their
+observation part once per action chunk (``SpikingConditionalUnet1d.condition``), so they cost
+``observation_condition_macs()`` MACs per chunk. The ANN twin is priced the same way
+(:func:`count_ann_twin`): LeRobot's U-Net recomputes them at every step, which an ANN need not.
 
 Elementwise work (GroupNorm, FiLM, Mish, the LIF update, threshold offsets) is not counted,
 as in the paper.
@@ -155,8 +160,11 @@ class OperationCounter:
         return out
 
 
-def count_ann_twin(config, global_cond_dim: int) -> list[LayerCount]:
-    """MACs of LeRobot's ``DiffusionConditionalUnet1d`` at the same dims, one sample, one step."""
+def count_ann_twin(config, global_cond_dim: int) -> tuple[list[LayerCount], float]:
+    """MACs of LeRobot's ``DiffusionConditionalUnet1d`` at the same dims, one sample: the rows of
+    one denoising step, and the MACs per action chunk of its condition, priced as SDP computes
+    its own (the FiLM encoders' observation columns once per chunk, the diffusion-step MLP and
+    step columns from a table)."""
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d
 
     ann = DiffusionConditionalUnet1d(config, global_cond_dim=global_cond_dim)
@@ -168,7 +176,11 @@ def count_ann_twin(config, global_cond_dim: int) -> list[LayerCount]:
             torch.zeros(1, global_cond_dim),
         )
     counter.remove()
-    return counter.results()
+    encoders = [m[-1] for n, m in ann.named_modules() if n.endswith("cond_encoder")]
+    per_chunk = global_cond_dim * sum(linear.out_features for linear in encoders)
+    condition = ("diffusion_step_encoder.", "cond_encoder.")
+    rows = [r for r in counter.results() if not any(c in r.name for c in condition)]
+    return rows, float(per_chunk)
 
 
 def spike_input_layers(unet) -> set[str]:

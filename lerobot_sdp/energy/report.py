@@ -3,15 +3,15 @@
     E_SNN = E_AC x SOPs + E_MAC x float MACs,    E_ANN = E_MAC x AOPs,
 
 where AOPs are the MACs of LeRobot's ``DiffusionConditionalUnet1d`` at the same dims, counted
-by the same hooks (:mod:`lerobot_sdp.energy.counting`). The float MACs, which the paper leaves
-out, are the encoding conv, the diffusion-step MLP, the FiLM linears and the condition skip.
-Per-operation energies are in picojoules, 45 nm (Horowitz, ISSCC 2014): fp32 E_AC = 0.9 pJ
+by the same hooks (:mod:`lerobot_sdp.energy.counting`). The float MACs per step, which the
+paper leaves out, are the encoding conv's. Per-operation energies are in picojoules, 45 nm (Horowitz, ISSCC 2014): fp32 E_AC = 0.9 pJ
 (32-bit float add), E_MAC = 4.6 pJ (mult + add). The paper prints them as "uJ"; they are
 picojoules per operation. The model counts arithmetic only, not memory traffic.
 
-Counts are per sample and per denoising step; a chunk is ``num_inference_steps`` steps plus,
-for image policies, one pass of the observation encoder (the same float ANN for SDP and the
-ANN baseline, so it is reported as its own share).
+Counts are per sample and per denoising step; a chunk is ``num_inference_steps`` steps, plus
+one pass of the condition's observation columns (the FiLM linears and the condition skip; the
+ANN's FiLM encoders priced the same way), plus, for image policies, one pass of the observation
+encoder (the same float ANN for SDP and the ANN baseline, so it is reported as its own share).
 """
 
 import math
@@ -42,6 +42,8 @@ class EnergyReport:
     snn_layers: list[LayerCount]
     ann_layers: list[LayerCount]
     encoder_macs_per_chunk: float = 0.0
+    condition_macs_per_chunk: float = 0.0  # SDP's observation terms of the condition maps
+    ann_condition_macs_per_chunk: float = 0.0  # the same for the ANN twin
     thresholds: dict[str, list[float]] = field(default_factory=dict)
 
     @property
@@ -60,7 +62,11 @@ class EnergyReport:
         e_snn = (self.e_ac_pj * self.sops + self.e_mac_pj * self.snn_float_macs) * 1e-6  # uJ
         e_ann = self.e_mac_pj * self.ann_macs * 1e-6
         e_enc = self.e_mac_pj * self.encoder_macs_per_chunk * 1e-6
+        e_cond_snn = self.e_mac_pj * self.condition_macs_per_chunk * 1e-6
+        e_cond_ann = self.e_mac_pj * self.ann_condition_macs_per_chunk * 1e-6
         steps = self.num_inference_steps
+        chunk_snn = steps * e_snn + e_enc + e_cond_snn
+        chunk_ann = steps * e_ann + e_enc + e_cond_ann
         spike_rows = [r for r in self.snn_layers if r.kind == "spike"]
         dense_spike_macs = sum(r.macs for r in spike_rows)
         return {
@@ -74,11 +80,13 @@ class EnergyReport:
             },
             "per_action_chunk": {
                 "num_inference_steps": steps,
-                "energy_snn_uJ": steps * e_snn + e_enc,
-                "energy_ann_uJ": steps * e_ann + e_enc,
+                "energy_snn_uJ": chunk_snn,
+                "energy_ann_uJ": chunk_ann,
                 "observation_encoder_uJ": e_enc,
-                "observation_encoder_share_of_snn_pct": 100.0 * e_enc / (steps * e_snn + e_enc),
-                "reduction_pct": 100.0 * (1 - (steps * e_snn + e_enc) / (steps * e_ann + e_enc)),
+                "observation_encoder_share_of_snn_pct": 100.0 * e_enc / chunk_snn,
+                "condition_snn_uJ": e_cond_snn,
+                "condition_ann_uJ": e_cond_ann,
+                "reduction_pct": 100.0 * (1 - chunk_snn / chunk_ann),
             },
             # MAC-weighted mean input firing rate over the spike-input layers
             "mean_firing_rate": (
@@ -121,7 +129,8 @@ class EnergyReport:
             f"reduction {step['reduction_pct']:.1f}%",
             f"per action chunk ({chunk['num_inference_steps']} steps): SNN {chunk['energy_snn_uJ']:.4g} uJ vs "
             f"ANN {chunk['energy_ann_uJ']:.4g} uJ, reduction {chunk['reduction_pct']:.1f}% "
-            f"(observation encoder {chunk['observation_encoder_share_of_snn_pct']:.1f}% of SNN chunk)",
+            f"(observation encoder {chunk['observation_encoder_share_of_snn_pct']:.1f}% of SNN chunk; "
+            f"condition once per chunk: SNN {chunk['condition_snn_uJ']:.3g} uJ, ANN {chunk['condition_ann_uJ']:.3g} uJ)",
             f"MAC-weighted mean input firing rate {t['mean_firing_rate']:.3f} over {self.n_samples} samples",
         ]
         return "\n".join(lines)
@@ -161,6 +170,8 @@ def measure_energy(
     policy.eval()
     unet = policy.spiking_unet
     config = policy.config
+    # the condition's timestep table is built once per set of weights, not per chunk: not counted
+    unet.condition(torch.zeros(1, dtype=torch.long, device=next(unet.parameters()).device), None)
     counter = OperationCounter(
         unet, snn_timesteps=config.snn_timesteps, spike_layers=spike_input_layers(unet)
     )
@@ -191,6 +202,7 @@ def measure_energy(
     if encoder_counter is not None:  # batch_size stays 1, so rows hold whole-call sums
         encoder_counter.remove()
         encoder_macs = sum(r.macs for r in encoder_counter.rows.values()) / n_samples
+    ann_layers, ann_condition_macs = count_ann_twin(config, unet.global_cond_dim)
     return EnergyReport(
         preset=preset if (e_ac_pj, e_mac_pj) == (None, None) else f"{preset} (overridden)",
         e_ac_pj=e_ac,
@@ -199,7 +211,9 @@ def measure_energy(
         num_inference_steps=steps,
         n_samples=n_samples,
         snn_layers=counter.results(),
-        ann_layers=count_ann_twin(config, unet.global_cond_dim),
+        ann_layers=ann_layers,
         encoder_macs_per_chunk=encoder_macs,
+        condition_macs_per_chunk=float(unet.observation_condition_macs()),
+        ann_condition_macs_per_chunk=ann_condition_macs,
         thresholds={name: lif.threshold.detach().cpu().tolist() for name, lif in unet.lif_nodes()},
     )
