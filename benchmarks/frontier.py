@@ -193,8 +193,12 @@ def reprice(path: Path, root: str) -> None:
     meta = LeRobotDatasetMetadata(setup.repo_id, root=root)
     features = {k: f for k, f in dataset_to_policy_features(meta.features).items() if k in ablation.KEYS}
     for r in record["results"]:
+        if "sops_per_step" not in r:
+            raise SystemExit(f"{path}: {r['name']!r} has no energy counts; is it a frontier run?")
+    for r in record["results"]:
         config = ablation.make_config(r["policy"], features, setup, r["overrides"])
         policy = (SpikingDiffusionPolicy if r["policy"] == "sdp" else DiffusionPolicy)(config)
+        policy.diffusion.num_inference_steps = 1  # the counts wanted here are the same at every step
         g = torch.Generator().manual_seed(0)
         observations = {
             k: torch.rand(ENERGY_SAMPLES, config.n_obs_steps, *f.shape, generator=g) * 2 - 1
