@@ -97,7 +97,8 @@ def median_time(fn, repeats, warmup, device):
     return statistics.median(times)
 
 
-def time_train_step(policy, batch, repeats, warmup, device, forward=None):
+def train_step_fn(policy, batch, forward=None):
+    """One training step (forward, backward, Adam) of ``policy`` on ``batch``, as a closure."""
     policy.train()
     opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
     forward = forward or policy.forward
@@ -108,7 +109,11 @@ def time_train_step(policy, batch, repeats, warmup, device, forward=None):
         opt.step()
         opt.zero_grad(set_to_none=True)
 
-    return median_time(step, repeats, warmup, device)
+    return step
+
+
+def time_train_step(policy, batch, repeats, warmup, device, forward=None):
+    return median_time(train_step_fn(policy, batch, forward), repeats, warmup, device)
 
 
 def saved_activation_mb(policy, batch):
@@ -165,21 +170,14 @@ def set_lif_fused(policy, fused: bool):
 def time_fused_and_plain_train_steps(policy, batch, repeats, device) -> tuple[float, float]:
     """Median training step with the fused and with the plain LIF, taken in alternation (one
     optimizer), so that drift in the machine's speed falls on both alike."""
-    policy.train()
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
+    step = train_step_fn(policy, batch)
     times = {True: [], False: []}
     for i in range(repeats + 1):  # the first round warms both up
         for fused in (True, False):
             set_lif_fused(policy, fused)
-            sync(device)
-            t0 = time.perf_counter()
-            loss, _ = policy.forward(batch)
-            loss.backward()
-            opt.step()
-            opt.zero_grad(set_to_none=True)
-            sync(device)
+            t = median_time(step, 1, 0, device)
             if i:
-                times[fused].append(time.perf_counter() - t0)
+                times[fused].append(t)
     set_lif_fused(policy, True)
     return statistics.median(times[True]), statistics.median(times[False])
 
