@@ -9,7 +9,7 @@ from lerobot.configs.types import NormalizationMode
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
-from lerobot_sdp.spiking.surrogate import SURROGATES
+from lerobot_sdp.spiking import RESETS, SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
 
@@ -50,6 +50,9 @@ class SpikingDiffusionConfig(DiffusionConfig):
     SDP fields:
         snn_timesteps: T_S, SNN timesteps per denoiser call (paper: 4; Table III ablates 1-8).
         lif_tau: membrane decay factor tau of Eq. 4, in [0, 1].
+        lif_reset: ``"hard"`` (Eq. 4: a neuron that fired restarts from 0) or ``"soft"`` (its
+            threshold is subtracted, so the charge above it carries into the next SNN step;
+            not in the paper).
         threshold_mode: ``"lcmt"`` (learnable channel-wise thresholds, Eq. 9-11) or
             ``"fixed"`` (one constant threshold for every channel; the rest of SDP unchanged, so
             not the SDDPM network of Table II).
@@ -121,6 +124,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
     # Spiking U-Net.
     snn_timesteps: int = 4
     lif_tau: float = 0.25
+    lif_reset: str = "hard"
     threshold_mode: str = "lcmt"
     threshold_init: float = 0.5
     threshold_offset: float = 0.0
@@ -154,6 +158,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`snn_timesteps` must be an integer >= 1, got {self.snn_timesteps!r}.")
         if not 0.0 <= self.lif_tau <= 1.0:
             raise ValueError(f"`lif_tau` must lie in [0, 1], got {self.lif_tau}.")
+        if self.lif_reset not in RESETS:
+            raise ValueError(f"`lif_reset` must be one of {RESETS}, got {self.lif_reset!r}.")
         if self.threshold_mode not in THRESHOLD_MODES:
             raise ValueError(
                 f"`threshold_mode` must be one of {THRESHOLD_MODES}, got {self.threshold_mode!r}."

@@ -55,7 +55,7 @@ class Conv1d(nn.Conv1d):
         length = (length + 2 * pad - k) // stride + 1
         if dilation != 1 or self.padding_mode != "zeros" or self.out_channels * k < 2 * n * length:
             return super().forward(x)
-        windows = F.pad(x, (pad, pad)).unfold(2, k, stride)  # (N, C, L_out, k)
+        windows = (F.pad(x, (pad, pad)) if pad else x).unfold(2, k, stride)  # (N, C, L_out, k)
         windows = windows.permute(0, 2, 1, 3).reshape(n * length, c * k)
         weight = self.weight.view(self.out_channels, c * k)
         out = windows @ weight.t() if self.bias is None else torch.addmm(self.bias, windows, weight.t())
@@ -71,6 +71,7 @@ def make_lif(channels: int, config) -> LIFNode:
         threshold_offset=config.threshold_offset,
         surrogate=make_surrogate(config.surrogate, config.surrogate_window, config.surrogate_alpha),
         threshold_stagger=config.threshold_stagger,
+        reset=config.lif_reset,
     )
 
 

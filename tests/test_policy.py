@@ -59,6 +59,7 @@ def test_defaults_are_the_pusht_lowdim_recipe():
     [
         ("snn_timesteps", 0, "snn_timesteps"),
         ("lif_tau", 1.5, r"lif_tau.*\[0, 1\]"),
+        ("lif_reset", "subtract", r"lif_reset.*hard"),
         ("threshold_mode", "adaptive", "threshold_mode"),
         ("threshold_init", 1.0, r"threshold_init.*\(-1, 1\)"),
         ("threshold_offset", 0.001, "threshold_offset"),

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from lerobot_sdp.spiking.lif import (
+    RESETS,
     FusedLIFFunction,
     LIFNode,
     lif_multistep_reference,
@@ -157,9 +158,10 @@ def test_dl_dm_matches_eq11(surrogate):
         assert lif.m.grad.abs().sum() > 0  # the test data exercises the window
 
 
+@pytest.mark.parametrize("soft_reset", [False, True], ids=["hard", "soft"])
 @pytest.mark.parametrize("surrogate", [make_surrogate(name) for name in SURROGATES], ids=list(SURROGATES))
 @pytest.mark.parametrize("tau", [0.25, 0.9, 1.0])
-def test_fused_gradients_identical_to_reference(tau, surrogate):
+def test_fused_gradients_identical_to_reference(tau, surrogate, soft_reset):
     torch.manual_seed(1)
     T, N, C, L = 4, 2, 6, 8
     x = torch.randn(T, N, C, L, dtype=torch.float64) * 0.6 + 0.3
@@ -167,8 +169,8 @@ def test_fused_gradients_identical_to_reference(tau, surrogate):
     g = torch.randn(T, N, C, L, dtype=torch.float64)
     grads = []
     for fn in (
-        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate),
-        lambda x, th: lif_multistep_reference(x, th, tau, surrogate),
+        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate, soft_reset),
+        lambda x, th: lif_multistep_reference(x, th, tau, surrogate, soft_reset),
     ):
         xi = x.clone().requires_grad_()
         mi = m.clone().requires_grad_()
@@ -257,11 +259,24 @@ def test_staggered_fused_gradients_identical_to_reference():
     assert grads[0][1].abs().sum() > 0
 
 
+def test_soft_reset_keeps_the_charge_above_threshold():
+    # tau 1, theta 0.5, a constant 0.375 (exact in binary). Hard: 0.375, 0.75 (fire, 0), 0.375,
+    # 0.75 (fire, 0), ...: the excess 0.25 is lost. Soft: 0.375, 0.75 (fire, 0.25), 0.625 (fire,
+    # 0.125), 0.5 (fire, 0), 0.375, 0.75 (fire): the count follows 6 * 0.375 / 0.5 = 4.5.
+    x = _seq([0.375] * 6).float()
+    hard = LIFNode(1, tau=1.0, threshold_mode="fixed", threshold_init=0.5)
+    soft = LIFNode(1, tau=1.0, threshold_mode="fixed", threshold_init=0.5, reset="soft")
+    assert hard(x).flatten().tolist() == [0, 1, 0, 1, 0, 1]
+    assert soft(x).flatten().tolist() == [0, 1, 1, 1, 0, 1]
+
+
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="threshold_mode"):
         LIFNode(2, threshold_mode="adaptive")
     with pytest.raises(ValueError, match="threshold_stagger"):
         LIFNode(2, threshold_stagger=-0.1)
+    with pytest.raises(ValueError, match="reset"):
+        LIFNode(2, reset="subtract")
     with pytest.raises(ValueError, match="channels"):
         LIFNode(2)(torch.zeros(4, 1, 3, 5))
 
@@ -274,9 +289,11 @@ def test_no_state_leaks_between_calls():
     assert not math.isnan(lif.threshold.item())
 
 
-def test_inference_path_gives_the_same_spikes_as_training_paths():
+@pytest.mark.parametrize("reset", RESETS)
+@pytest.mark.parametrize("stagger", [0.0, 0.5])
+def test_inference_path_gives_the_same_spikes_as_training_paths(stagger, reset):
     torch.manual_seed(3)
-    lif = LIFNode(5, tau=0.4)
+    lif = LIFNode(5, tau=0.4, threshold_stagger=stagger, reset=reset)
     x = torch.randn(4, 2, 5, 7) * 0.8 + 0.3
     with torch.no_grad():
         inference = lif(x)
@@ -286,6 +303,32 @@ def test_inference_path_gives_the_same_spikes_as_training_paths():
     assert training.requires_grad and not inference.requires_grad
     assert torch.equal(inference, training) and torch.equal(inference, reference)
     assert 0 < inference.mean() < 1
+
+
+@pytest.mark.parametrize("threshold_mode", ["lcmt", "fixed"])
+def test_inference_follows_a_threshold_changed_in_place(threshold_mode):
+    """The inference path caches theta and the offsets; a changed threshold must not be missed."""
+    lif = LIFNode(2, tau=0.0, threshold_mode=threshold_mode, threshold_init=0.5, threshold_stagger=0.2)
+    x = torch.full((4, 1, 2, 1), 0.35)  # offsets d_t = -0.1, -0.033, 0.033, 0.1
+
+    def counts(x):
+        with torch.no_grad():
+            return lif(x).sum(0).flatten().tolist()
+
+    assert counts(x) == [0, 0]  # 0.35 - d_t < 0.5
+    ((name, value),) = lif.state_dict().items()
+    new = m_from_threshold(0.3) if threshold_mode == "lcmt" else 0.3
+    lif.load_state_dict({name: torch.full_like(value, new)})  # in place: same storage, new version
+    assert counts(x) == [3, 3]  # 0.35 - d_t >= 0.3 for d_t <= 0.05
+    lif.threshold_stagger = 0.0
+    assert counts(x) == [4, 4]
+    lif.threshold_stagger = 0.2
+    assert counts(x) == [3, 3]
+    assert counts(x[:2]) == [1, 1]  # T_S = 2: d_t = -0.1, 0.1
+    if threshold_mode == "lcmt":  # an optimizer step moves m in place
+        lif.m.grad = torch.full_like(lif.m, -1.0)
+        torch.optim.SGD(lif.parameters(), lr=1.0).step()  # theta 0.3 -> 0.83
+        assert counts(x) == [0, 0]
 
 
 def test_threshold_and_membrane_stay_fp32_for_bf16_input():

@@ -226,6 +226,14 @@ def test_no_block_is_frozen_with_staggered_thresholds_and_norm_over_time():
     assert _frozen_tensors(policy) == []
 
 
+def test_soft_reset_reaches_every_lif_layer_and_trains_every_block():
+    torch.manual_seed(0)
+    policy = SpikingDiffusionPolicy(small_config(lif_reset="soft"))
+    nodes = policy.diffusion.unet.lif_nodes()
+    assert nodes and {node.reset for _, node in nodes} == {"soft"}
+    assert _frozen_tensors(policy) == []
+
+
 def test_norm_over_time_keeps_what_differs_between_timesteps():
     torch.manual_seed(0)
     per_step, over_time = SpikeGroupNorm(2, 4, over_time=False), SpikeGroupNorm(2, 4, over_time=True)
