@@ -93,11 +93,13 @@ def lif_forward_loop(x_seq: Tensor, theta: Tensor, tau: float, u_seq: Tensor, so
     return s_seq
 
 
-def lif_inference_loop(x_seq: Tensor, theta: Tensor, tau: float, soft_reset: bool) -> Tensor:
+def lif_inference_loop(
+    x_seq: Tensor, theta: Tensor, tau: float, soft_reset: bool, overwrite_input: bool = False
+) -> Tensor:
     """The T_S loop for inference: no stored potentials, and spikes kept as booleans.
 
     The hard reset u * (1 - s) zeroes the fired entries in place (out of place at t = 0, where u
-    is the input), and the spikes become floats in one conversion at the end rather than one per
+    is the input, unless ``overwrite_input``), and the spikes become floats in one conversion at the end rather than one per
     timestep: at batch 1 each kernel launch costs more than its arithmetic, so fewer of them is
     what makes this loop faster.
     """
@@ -109,7 +111,7 @@ def lif_inference_loop(x_seq: Tensor, theta: Tensor, tau: float, soft_reset: boo
         if t + 1 < x_seq.shape[0] and soft_reset:
             v = u - s * theta
         elif t + 1 < x_seq.shape[0]:
-            v = x.masked_fill(s, 0.0) if v is None else u.masked_fill_(s, 0.0)
+            v = x.masked_fill(s, 0.0) if v is None and not overwrite_input else u.masked_fill_(s, 0.0)
     return fired.to(x_seq.dtype)
 
 
@@ -258,9 +260,9 @@ class LIFNode(nn.Module):
         )
         if self.fused and not needs_graph:
             theta, offsets = self._inference_constants(x_seq)
-            if offsets is not None:
+            if offsets is not None:  # a new tensor, which the loop may then overwrite
                 x_seq = x_seq - offsets
-            spikes = lif_inference_loop(x_seq, theta, self.tau, self.reset == "soft")
+            spikes = lif_inference_loop(x_seq, theta, self.tau, self.reset == "soft", offsets is not None)
         else:
             theta = self.threshold.float()
             if self.threshold_stagger:
