@@ -295,8 +295,10 @@ def test_inference_path_gives_the_same_spikes_as_training_paths(stagger, reset):
     torch.manual_seed(3)
     lif = LIFNode(5, tau=0.4, threshold_stagger=stagger, reset=reset)
     x = torch.randn(4, 2, 5, 7) * 0.8 + 0.3
+    given = x.clone()
     with torch.no_grad():
         inference = lif(x)
+    assert torch.equal(x, given)  # the inference loop resets in place, but never in the input
     training = lif(x)  # m requires grad: the fused autograd node
     lif.fused = False
     reference = lif(x)

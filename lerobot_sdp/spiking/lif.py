@@ -99,19 +99,23 @@ def lif_inference_loop(
     """The T_S loop for inference: no stored potentials, and spikes kept as booleans.
 
     The hard reset u * (1 - s) zeroes the fired entries in place (out of place at t = 0, where u
-    is the input, unless ``overwrite_input``), and the spikes become floats in one conversion at the end rather than one per
-    timestep: at batch 1 each kernel launch costs more than its arithmetic, so fewer of them is
-    what makes this loop faster.
+    is the input, unless ``overwrite_input``), and the spikes become floats in one conversion at
+    the end rather than one per timestep: at batch 1 each kernel launch costs more than its
+    arithmetic, so fewer of them is what makes this loop faster.
     """
     fired = torch.empty(x_seq.shape, dtype=torch.bool, device=x_seq.device)
     v = None
     for t, (x, s) in enumerate(zip(x_seq.unbind(0), fired.unbind(0), strict=True)):
         u = x if v is None else torch.add(x, v, alpha=tau)  # charge
         torch.ge(u, theta, out=s)  # fire
-        if t + 1 < x_seq.shape[0] and soft_reset:
+        if t + 1 == x_seq.shape[0]:
+            break
+        if soft_reset:  # reset
             v = u - s * theta
-        elif t + 1 < x_seq.shape[0]:
-            v = x.masked_fill(s, 0.0) if v is None and not overwrite_input else u.masked_fill_(s, 0.0)
+        elif v is None and not overwrite_input:
+            v = x.masked_fill(s, 0.0)
+        else:
+            v = u.masked_fill_(s, 0.0)
     return fired.to(x_seq.dtype)
 
 
