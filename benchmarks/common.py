@@ -17,11 +17,8 @@ def parse_episodes(text: str) -> list[int]:
     return list(range(int(first), int(last or first) + 1))
 
 
-def provenance() -> dict:
-    """The commit (with ``-dirty`` when the tree has changes), the command and the machine of a result."""
-    import lerobot
-    import torch
-
+def _commit() -> str:
+    """HEAD of this checkout, with ``-dirty`` when tracked files differ from it."""
     repo = Path(__file__).resolve().parents[1]
 
     def git(*args: str) -> str:
@@ -35,6 +32,20 @@ def provenance() -> dict:
     commit = git("rev-parse", "HEAD") or "unknown"
     if git("status", "--porcelain", "--untracked-files=no"):
         commit += "-dirty"
+    return commit
+
+
+# read when a benchmark starts: a run of hours records the code it ran, not what the tree holds
+# by the time it writes its result
+COMMIT_AT_START = _commit()
+
+
+def provenance() -> dict:
+    """The commit the run started from (with ``-dirty`` when the tree had changes), the command and the machine."""
+    import lerobot
+    import torch
+
+    commit = COMMIT_AT_START
     cpu = platform.processor() or platform.machine()
     with contextlib.suppress(OSError, StopIteration):
         cpu = next(
