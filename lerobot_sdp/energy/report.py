@@ -5,8 +5,8 @@
 where AOPs are the MACs of LeRobot's ``DiffusionConditionalUnet1d`` at the same dims, counted
 by the same hooks (:mod:`lerobot_sdp.energy.counting`). The float MACs per step, which the
 paper leaves out, are the encoding conv's. Per-operation energies are in picojoules, 45 nm
-(Horowitz, ISSCC 2014): fp32 E_AC = 0.9 pJ (32-bit float add), E_MAC = 4.6 pJ (mult + add). The paper prints them as "uJ"; they are
-picojoules per operation. The model counts arithmetic only, not memory traffic.
+(Horowitz, ISSCC 2014): fp32 E_AC = 0.9 pJ (32-bit float add), E_MAC = 4.6 pJ (mult + add).
+The paper prints them as "uJ"; they are picojoules per operation. The model counts arithmetic only, not memory traffic.
 
 Counts are per sample and per denoising step; a chunk is ``num_inference_steps`` steps, plus
 one pass of the condition's observation columns (the FiLM linears and the condition skip; the
