@@ -97,6 +97,11 @@ class SpikingDiffusionConfig(DiffusionConfig):
             never saved in the SDP checkpoint; logged as ``teacher_loss``. None: no teacher.
             Not in the paper.
         teacher_weight: weight of the teacher's term (> 0).
+        init_from: a LeRobot ``diffusion`` checkpoint that fits as ``teacher_path`` does (it may be
+            the same one) whose weights start a new SDP wherever a layer has a counterpart of the
+            same shape (:func:`lerobot_sdp.teacher.warm_start`). Read only when the policy is built
+            from its config, never by ``from_pretrained``: resuming and evaluating do not need it.
+            None: SDP's own initialisation. Not in the paper.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -139,6 +144,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
     spike_rate_target: float = 0.0
     teacher_path: str | None = None
     teacher_weight: float = 1.0
+    init_from: str | None = None
 
     def __post_init__(self):
         try:

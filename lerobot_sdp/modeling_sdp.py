@@ -8,6 +8,7 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
   per-layer spread of the LIF thresholds), which ``lerobot-train`` logs next to the loss, and
   adds the spike budget (``spike_rate_weight``) and the ANN teacher's term
   (``teacher_path``, :mod:`lerobot_sdp.teacher`) to the loss;
+* a new policy may start from an ANN checkpoint's weights (``init_from``);
 * ``get_optim_params`` puts the LCMT parameters in their own optimizer group
   (``threshold_lr``, no weight decay);
 * observations that are missing, of the wrong shape or dtype, or hold NaN or inf, and
@@ -19,6 +20,7 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
 """
 
 import json
+from contextvars import ContextVar
 from pathlib import Path
 
 import torch
@@ -36,11 +38,14 @@ from torch import Tensor
 from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 from lerobot_sdp.model_card import make_model_card
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
-from lerobot_sdp.teacher import load_teacher
+from lerobot_sdp.teacher import load_teacher, warm_start
 
 # Normalized observations lie in [-1, 1] on the training data (MIN_MAX) or within a few standard
 # deviations (MEAN_STD); a magnitude above this is a feature the preprocessor did not normalize.
 NORMALIZED_LIMIT = 100.0
+
+# Set while from_pretrained builds the policy: the checkpoint's weights replace any warm start.
+_LOADING_CHECKPOINT = ContextVar("sdp_loading_checkpoint", default=False)
 
 
 class SpikingDiffusionPolicy(DiffusionPolicy):
@@ -68,11 +73,13 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         ann_unet = getattr(self.diffusion.unet, "_orig_mod", self.diffusion.unet)
         cond_dim = ann_unet.down_modules[0][0].cond_encoder[-1].in_features
         unet = SpikingConditionalUnet1d(config, global_cond_dim=cond_dim - config.diffusion_step_embed_dim)
+        self.diffusion.unet = unet
+        if config.init_from is not None and not _LOADING_CHECKPOINT.get():
+            warm_start(self, config.init_from)
         if config.compile_model:
             # Module.compile compiles in place: unlike torch.compile(unet), it adds no
             # `_orig_mod.` prefix to the state dict, so checkpoints load across compile settings.
             unet.compile(mode=config.compile_mode)
-        self.diffusion.unet = unet
 
     @property
     def spiking_unet(self) -> SpikingConditionalUnet1d:
@@ -273,7 +280,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):
         """LeRobot's loader, with errors that name the checkpoint: a path that is neither a folder
-        nor a Hub repo id, and a damaged ``config.json``."""
+        nor a Hub repo id, and a damaged ``config.json``. ``init_from`` is not read."""
+        loading = _LOADING_CHECKPOINT.set(True)
         try:
             policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
         except HFValidationError as e:
@@ -286,6 +294,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 f"the config.json of {pretrained_name_or_path} is not valid JSON ({e}); the checkpoint is "
                 "damaged: save or download it again."
             ) from e
+        finally:
+            _LOADING_CHECKPOINT.reset(loading)
         if Path(pretrained_name_or_path).is_dir():  # where generate_model_card looks for energy.json
             policy.checkpoint_folder = Path(pretrained_name_or_path)
         return policy

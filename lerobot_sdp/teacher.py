@@ -1,4 +1,4 @@
-"""An ANN teacher for SDP: a frozen LeRobot ``diffusion`` policy whose denoiser SDP imitates.
+"""A LeRobot ``diffusion`` checkpoint (an ANN) as SDP's teacher and as its warm start.
 
 With ``teacher_path`` set, every training step also runs the teacher's U-Net on the student's
 own noisy action chunk, diffusion timestep and observation, and adds
@@ -10,7 +10,18 @@ The teacher is loaded through LeRobot (``DiffusionPolicy.from_pretrained``) at t
 step, kept outside the module tree (so it is neither saved in the SDP checkpoint nor moved or
 optimized with it) and never loaded to evaluate. Both policies read the same normalized batch,
 so the teacher must have been trained on the same dataset with the same normalization.
+
+With ``init_from`` set, a new SDP starts from that checkpoint's weights wherever a layer of the
+spiking U-Net has a counterpart of the same shape in LeRobot's (:func:`warm_start`): the convs,
+GroupNorms, FiLM maps and step MLP. The ANN's first conv, which reads the action, seeds the
+temporal encoding block; its last 1x1 conv seeds the decoding block's. What has no counterpart
+(the first residual block's first conv, the GroupNorms after the residual and the down- and
+upsampling convs, the LIF thresholds, the decoder's timestep weights and condition skip) keeps
+its own initialisation.
 """
+
+import logging
+import re
 
 import torch
 from huggingface_hub.errors import HFValidationError
@@ -54,28 +65,93 @@ def teacher_mismatches(student, teacher) -> list[str]:
 
 def load_teacher(config, device: torch.device) -> DiffusionPolicy:
     """The frozen teacher at ``config.teacher_path``, checked against ``config``, in eval mode on ``device``."""
-    path = config.teacher_path
+    return load_ann(config.teacher_path, config, device, field="teacher_path")
+
+
+def load_ann(path: str, config, device: torch.device, field: str) -> DiffusionPolicy:
+    """The LeRobot ``diffusion`` policy at ``path`` (the value of the config ``field``), checked
+    against the SDP ``config``, frozen, in eval mode on ``device``."""
     try:
         teacher_config = PreTrainedConfig.from_pretrained(path)
     except (HFValidationError, FileNotFoundError, OSError) as e:
         raise FileNotFoundError(
-            f"`teacher_path` {path!r}: no LeRobot checkpoint there (a folder with config.json and "
+            f"`{field}` {path!r}: no LeRobot checkpoint there (a folder with config.json and "
             f"model.safetensors, or a Hub repo id) ({e})."
         ) from e
     if teacher_config.type != "diffusion":
         raise ValueError(
-            f"`teacher_path` {path!r} holds a {teacher_config.type!r} policy; the teacher must be a "
-            "LeRobot `diffusion` policy (an ANN)."
+            f"`{field}` {path!r} holds a {teacher_config.type!r} policy; it must be a LeRobot "
+            "`diffusion` policy (an ANN)."
         )
     problems = teacher_mismatches(config, teacher_config)
     if problems:
         raise ValueError(
-            f"`teacher_path` {path!r} does not fit this SDP, so its output is no target for SDP's:\n  "
+            f"`{field}` {path!r} does not fit this SDP (as teacher, its output would be no target "
+            "for SDP's; as warm start, its weights would have been trained for another task):\n  "
             + "\n  ".join(problems)
-            + "\nTrain the teacher with the same features, horizon, noise schedule, prediction type and "
+            + "\nTrain the ANN with the same features, horizon, noise schedule, prediction type and "
             "normalization (configs/diffusion_pusht_keypoints.json matches the SDP defaults)."
         )
     teacher_config.device = str(device)
     teacher = DiffusionPolicy.from_pretrained(path, config=teacher_config, strict=True)
     teacher.to(device).eval().requires_grad_(False)
     return teacher
+
+
+# LeRobot's DiffusionConditionalUnet1d state-dict names -> SpikingConditionalUnet1d's, applied in
+# turn. The ANN's first residual block reads the action; SDP's reads C0 spike channels, so that
+# block's first conv seeds the encoding block instead, and its residual 1x1 conv has no counterpart.
+ANN_TO_SDP_KEYS = (
+    (r"^unet\.down_modules\.0\.0\.conv1\.block\.0\.", "unet.encoder.conv."),
+    (r"^unet\.down_modules\.0\.0\.conv1\.block\.1\.", "unet.encoder.norm."),
+    (r"\.conv([12])\.block\.0\.", r".conv\1."),
+    (r"\.conv([12])\.block\.1\.", r".norm\1."),
+    (r"\.cond_encoder\.1\.", ".film.1."),
+    (r"\.residual_conv\.(weight|bias)$", r".residual_conv.0.\1"),
+    (r"^unet\.(down|up)_modules\.(\d+)\.2\.", r"unet.\1_modules.\2.2.conv."),  # down/upsampling conv
+    (r"^unet\.final_conv\.0\.block\.0\.", "unet.final_conv.conv."),
+    (r"^unet\.final_conv\.0\.block\.1\.", "unet.final_conv.norm."),
+    (r"^unet\.final_conv\.1\.", "unet.decoder.conv."),
+)
+
+
+def sdp_key(ann_key: str) -> str:
+    """The name in SDP's ``diffusion`` state dict that the ANN's tensor ``ann_key`` maps to."""
+    for pattern, replacement in ANN_TO_SDP_KEYS:
+        ann_key = re.sub(pattern, replacement, ann_key)
+    return ann_key
+
+
+def warm_start(policy, path: str) -> list[str]:
+    """Copy the weights of the LeRobot ``diffusion`` checkpoint at ``path`` (``init_from``) into
+    ``policy``'s diffusion model wherever they have a counterpart (:data:`ANN_TO_SDP_KEYS`; the
+    observation encoders are LeRobot's in both); the names copied, in SDP's naming.
+
+    A counterpart of another shape means another architecture (``down_dims``, ``kernel_size``,
+    observation features): refused, naming the tensors, rather than started half-copied.
+    """
+    ann = load_ann(path, policy.config, torch.device("cpu"), field="init_from")
+    target = policy.diffusion.state_dict()
+    copies, misfits = {}, []
+    for ann_key, value in ann.diffusion.state_dict().items():
+        key = sdp_key(ann_key)
+        if key not in target:
+            continue
+        if target[key].shape != value.shape:
+            misfits.append(f"{ann_key} {tuple(value.shape)} -> {key} {tuple(target[key].shape)}")
+        else:
+            copies[key] = value
+    if misfits or not copies:
+        raise ValueError(
+            f"`init_from` {path!r}: its U-Net is not this SDP's (compare down_dims, kernel_size and the "
+            f"observation features; the ANN has {list(ann.config.down_dims)}, SDP {list(policy.config.down_dims)}); "
+            f"{len(misfits)} tensors differ in shape:\n  " + "\n  ".join(misfits[:20])
+        )
+    with torch.no_grad():
+        for key, value in copies.items():
+            target[key].copy_(value)
+    kept = sorted(k for k in set(target) - set(copies) if not k.endswith(".m"))
+    logging.info(
+        f"init_from {path}: {len(copies)} tensors copied; SDP's own init kept for the LIF thresholds and {kept}"
+    )
+    return sorted(copies)
