@@ -40,6 +40,12 @@ MATCHING_FIELDS = (
 )
 
 
+WHY_IT_MUST_FIT = {
+    "teacher_path": "so its output is no target for SDP's",
+    "init_from": "so its weights were trained for another task",
+}
+
+
 def teacher_mismatches(student, teacher) -> list[str]:
     """Every way the teacher's config does not fit the SDP ``student``'s, as ``"field: teacher X, SDP Y"``."""
     out = []
@@ -86,14 +92,16 @@ def load_ann(path: str, config, device: torch.device, field: str) -> DiffusionPo
     problems = teacher_mismatches(config, teacher_config)
     if problems:
         raise ValueError(
-            f"`{field}` {path!r} does not fit this SDP (as teacher, its output would be no target "
-            "for SDP's; as warm start, its weights would have been trained for another task):\n  "
+            f"`{field}` {path!r} does not fit this SDP, {WHY_IT_MUST_FIT[field]}:\n  "
             + "\n  ".join(problems)
             + "\nTrain the ANN with the same features, horizon, noise schedule, prediction type and "
             "normalization (configs/diffusion_pusht_keypoints.json matches the SDP defaults)."
         )
     teacher_config.device = str(device)
-    teacher = DiffusionPolicy.from_pretrained(path, config=teacher_config, strict=True)
+    try:
+        teacher = DiffusionPolicy.from_pretrained(path, config=teacher_config, strict=True)
+    except (FileNotFoundError, OSError) as e:
+        raise FileNotFoundError(f"`{field}` {path!r}: cannot read its weights ({e}).") from e
     teacher.to(device).eval().requires_grad_(False)
     return teacher
 

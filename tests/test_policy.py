@@ -819,3 +819,58 @@ def test_a_teacher_that_is_not_an_ann_or_not_there_is_named(tmp_path):
 def test_teacher_weight_is_checked(value):
     with pytest.raises(ValueError, match="`teacher_weight`"):
         small_config(teacher_weight=value)
+
+
+def test_init_from_starts_sdp_from_the_ann_weights_where_they_map(tmp_path):
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    from lerobot_sdp.teacher import sdp_key
+
+    _save_teacher(tmp_path / "ann")
+    ann = DiffusionPolicy.from_pretrained(tmp_path / "ann").diffusion.state_dict()
+    warm = _policy(init_from=str(tmp_path / "ann")).diffusion.state_dict()
+    plain = _policy().diffusion.state_dict()
+    # every ANN tensor has its SDP counterpart, but the residual 1x1 conv that reads the action
+    unmapped = sorted(k for k in ann if sdp_key(k) not in warm)
+    assert unmapped == [
+        "unet.down_modules.0.0.residual_conv.bias",
+        "unet.down_modules.0.0.residual_conv.weight",
+    ]
+    copied = {sdp_key(k): v for k, v in ann.items() if k not in unmapped}
+    for key, value in copied.items():
+        assert torch.equal(warm[key], value), key
+    assert torch.equal(warm["unet.encoder.conv.weight"], ann["unet.down_modules.0.0.conv1.block.0.weight"])
+    assert torch.equal(warm["unet.decoder.conv.weight"], ann["unet.final_conv.1.weight"])
+    assert torch.equal(warm["unet.up_modules.0.2.conv.weight"], ann["unet.up_modules.0.2.weight"])
+    # the rest (LIF thresholds, the first block's conv1, ...) is SDP's own initialisation
+    rest = set(warm) - set(copied)
+    assert {"unet.down_modules.0.0.conv1.weight", "unet.encoder.lif.m", "unet.decoder.timestep_weights"} <= rest
+    for key in rest:
+        assert torch.equal(warm[key], plain[key]), key
+    assert not torch.equal(warm["unet.mid_modules.0.conv1.weight"], plain["unet.mid_modules.0.conv1.weight"])
+
+
+def test_init_from_is_not_needed_to_resume_or_evaluate(tmp_path):
+    _save_teacher(tmp_path / "ann")
+    policy = _policy(init_from=str(tmp_path / "ann"))
+    policy.save_pretrained(tmp_path / "sdp")
+    (tmp_path / "ann" / "model.safetensors").unlink()  # gone: loading must not read it
+    loaded = SpikingDiffusionPolicy.from_pretrained(tmp_path / "sdp")
+    assert loaded.config.init_from == str(tmp_path / "ann")
+    for key, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    assert torch.isfinite(_chunk(loaded)).all()
+    with pytest.raises(FileNotFoundError, match="`init_from`.*cannot read its weights"):  # a new policy does
+        _policy(init_from=str(tmp_path / "ann"))
+
+
+def test_init_from_that_does_not_fit_is_refused_naming_what_differs(tmp_path):
+    _save_teacher(tmp_path / "wide", down_dims=(32, 64, 256))
+    with pytest.raises(ValueError, match=r"(?s)`init_from`.*differ in shape:\n  unet.down_modules.2.0.conv1"):
+        _policy(init_from=str(tmp_path / "wide"))
+    _save_teacher(tmp_path / "epsilon", prediction_type="epsilon")
+    with pytest.raises(ValueError, match="(?s)`init_from`.*prediction_type: teacher 'epsilon'"):
+        _policy(init_from=str(tmp_path / "epsilon"))
+    _policy().save_pretrained(tmp_path / "sdp")
+    with pytest.raises(ValueError, match="`init_from`.*'sdp' policy.*LeRobot `diffusion`"):
+        _policy(init_from=str(tmp_path / "sdp"))
