@@ -174,6 +174,57 @@ def test_finetune_from_sdp_checkpoint(trained):
     )
 
 
+def test_lerobot_train_warm_starts_from_an_ann_and_resumes_without_it(trained):
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    from lerobot_sdp import SpikingDiffusionConfig
+
+    from .conftest import ACTION_FEATURES, PUSHT_FEATURES
+
+    tmp, data, _, _ = trained
+    ann_dir = tmp / "ann"
+    ann_config = DiffusionConfig(
+        input_features=dict(PUSHT_FEATURES),
+        output_features=dict(ACTION_FEATURES),
+        down_dims=(16, 32, 64),
+        diffusion_step_embed_dim=16,
+        horizon=16,
+        n_action_steps=8,
+        prediction_type="sample",
+        normalization_mapping=dict(SpikingDiffusionConfig().normalization_mapping),
+        pretrained_backbone_weights=None,
+        device="cpu",
+    )
+    torch.manual_seed(3)
+    DiffusionPolicy(ann_config).save_pretrained(ann_dir)
+    out = tmp / "warm"
+    args = ["--dataset.repo_id=local/tiny_pusht", f"--dataset.root={data}", "--env.type=pusht"]
+    _run(
+        "lerobot-train",
+        "--policy.type=sdp",
+        *args,
+        "--env.obs_type=environment_state_agent_pos",
+        *TINY_POLICY,
+        f"--policy.init_from={ann_dir}",
+        "--policy.optimizer_lr=1e-5",  # 2 Adam steps move a weight by about 2e-5
+        "--steps=2",
+        "--save_freq=2",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--env_eval_freq=0",
+        f"--output_dir={out}",
+    )
+    ann = load_file(ann_dir / "model.safetensors")["diffusion.unet.mid_modules.0.conv1.block.0.weight"]
+    step2 = out / "checkpoints" / "000002" / "pretrained_model"
+    sdp = load_file(step2 / "model.safetensors")["diffusion.unet.mid_modules.0.conv1.weight"]
+    assert torch.allclose(sdp, ann, atol=1e-3), (sdp - ann).abs().max()
+
+    (ann_dir / "model.safetensors").unlink()  # resuming must not need it
+    _run("lerobot-train", f"--config_path={step2 / 'train_config.json'}", "--resume=true", "--steps=4")
+    assert (out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
+
+
 def _eval(policy_path, out_dir, env_extra=None, obs_type="environment_state_agent_pos"):
     _run(
         "lerobot-eval",

@@ -844,7 +844,11 @@ def test_init_from_starts_sdp_from_the_ann_weights_where_they_map(tmp_path):
     assert torch.equal(warm["unet.up_modules.0.2.conv.weight"], ann["unet.up_modules.0.2.weight"])
     # the rest (LIF thresholds, the first block's conv1, ...) is SDP's own initialisation
     rest = set(warm) - set(copied)
-    assert {"unet.down_modules.0.0.conv1.weight", "unet.encoder.lif.m", "unet.decoder.timestep_weights"} <= rest
+    assert {
+        "unet.down_modules.0.0.conv1.weight",
+        "unet.encoder.lif.m",
+        "unet.decoder.timestep_weights",
+    } <= rest
     for key in rest:
         assert torch.equal(warm[key], plain[key]), key
     assert not torch.equal(warm["unet.mid_modules.0.conv1.weight"], plain["unet.mid_modules.0.conv1.weight"])
