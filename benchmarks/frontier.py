@@ -98,6 +98,8 @@ def family(result: dict) -> str:
     if result["policy"] == "ann":
         return "ANN (LeRobot diffusion)"
     overrides = result["overrides"]
+    if overrides.get("init_from"):
+        return "SDP + ANN warm start"
     if overrides.get("teacher_path"):
         return "SDP + ANN teacher"
     if overrides.get("spike_rate_weight"):
@@ -110,6 +112,7 @@ COLORS = {
     "SDP": "tab:orange",
     "SDP + spike budget": "tab:green",
     "SDP + ANN teacher": "tab:purple",
+    "SDP + ANN warm start": "tab:blue",
 }
 
 
@@ -273,6 +276,7 @@ def pareto(rows: list[dict], preset: str, metric: str) -> list[dict]:
 
 def label(name: str) -> str:
     name = re.sub(r"teacher_path=\S+", "teacher", name)
+    name = re.sub(r"init_from=\S+", "warm start", name)
     name = name.replace("down_dims=", "").replace("teacher_weight=", "w=")
     return name.replace("spike_rate_weight=", "budget ")
 
