@@ -23,6 +23,8 @@ TINY_POLICY = [
     "--policy.device=cpu",
     "--policy.push_to_hub=false",
 ]
+# a two-step run that saves its checkpoint and skips the env evaluation
+TWO_STEPS = ["--steps=2", "--save_freq=2", "--batch_size=4", "--num_workers=0", "--env_eval_freq=0"]
 
 
 def _run(tool, *args, env_extra=None, timeout=600):
@@ -161,11 +163,7 @@ def test_finetune_from_sdp_checkpoint(trained):
         f"--dataset.root={data}",
         "--env.type=pusht",
         "--env.obs_type=environment_state_agent_pos",
-        "--steps=2",
-        "--save_freq=2",
-        "--batch_size=4",
-        "--num_workers=0",
-        "--env_eval_freq=0",
+        *TWO_STEPS,
         f"--output_dir={ft}",
     )
     assert (
@@ -208,11 +206,7 @@ def test_lerobot_train_warm_starts_from_an_ann_and_resumes_without_it(trained):
         *TINY_POLICY,
         f"--policy.init_from={ann_dir}",
         "--policy.optimizer_lr=1e-5",  # 2 Adam steps move a weight by about 2e-5
-        "--steps=2",
-        "--save_freq=2",
-        "--batch_size=4",
-        "--num_workers=0",
-        "--env_eval_freq=0",
+        *TWO_STEPS,
         f"--output_dir={out}",
     )
     ann = load_file(ann_dir / "model.safetensors")["diffusion.unet.mid_modules.0.conv1.block.0.weight"]
@@ -327,11 +321,7 @@ def _train_two_steps(data: Path, out: Path, *extra: str) -> str:
         f"--dataset.root={data}",
         *TINY_POLICY,
         *extra,
-        "--steps=2",
-        "--save_freq=2",
-        "--batch_size=4",
-        "--num_workers=0",
-        "--env_eval_freq=0",
+        *TWO_STEPS,
         f"--output_dir={out}",
     )
 
@@ -346,8 +336,7 @@ def test_two_process_data_parallel_run_trains_and_exits(trained):
     try:
         proc = subprocess.run(
             [*command, "--policy.type=sdp", f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}",
-             *TINY_POLICY, "--steps=2", "--save_freq=2", "--batch_size=4", "--num_workers=0",
-             "--env_eval_freq=0", f"--output_dir={out}"],
+             *TINY_POLICY, *TWO_STEPS, f"--output_dir={out}"],
             capture_output=True, text=True, env=env, timeout=300,
         )  # fmt: skip
     except subprocess.TimeoutExpired as e:
