@@ -277,8 +277,9 @@ def pareto(rows: list[dict], preset: str, metric: str) -> list[dict]:
 def label(name: str) -> str:
     name = re.sub(r"teacher_path=\S+", "teacher", name)
     name = re.sub(r"init_from=\S+", "warm start", name)
-    name = name.replace("down_dims=", "").replace("teacher_weight=", "w=")
-    return name.replace("spike_rate_weight=", "budget ")
+    name = name.replace("down_dims=", "").replace("teacher_weight=", "w=").replace("optimizer_lr=", "lr ")
+    name = name.replace("spike_rate_weight=", "budget ")
+    return name.replace(" spike_rate_target=", " above rate ")
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
