@@ -278,7 +278,7 @@ def label(name: str) -> str:
     name = re.sub(r"teacher_path=\S+", "teacher", name)
     name = re.sub(r"init_from=\S+", "warm start", name)
     name = name.replace("down_dims=", "").replace("teacher_weight=", "w=").replace("optimizer_lr=", "lr ")
-    name = name.replace("spike_rate_weight=", "budget ")
+    name = name.replace("spike_rate_weight=", "budget ").replace("snn_timesteps=", "T_S ")
     return name.replace(" spike_rate_target=", " above rate ")
 
 
