@@ -4,13 +4,19 @@
 
 Reads, for each run NAME in the folder (as ``benchmarks/train_robosuite_cpu_budget.sh`` writes
 them): ``NAME/checkpoints/last/pretrained_model/train_config.json``, ``NAME.log`` (training wall
-time from LeRobot's progress bar), ``NAME.eval/eval_info.json``.
+time from LeRobot's progress bar), ``NAME.eval/eval_info.json``. Each row keeps the SDP settings
+that the recipes and the defaults differ in, so that a table says which it measured.
 """
 
 import argparse
 import json
 import re
 from pathlib import Path
+
+from benchmarks.common import provenance
+
+# the SDP settings in which configs/sdp_robosuite_*.json differ from SDPConfig's defaults
+SDP_SETTINGS = ("snn_timesteps", "threshold_stagger", "norm_over_time", "condition_skip")
 
 
 def training_seconds(log: Path) -> float | None:
@@ -35,12 +41,13 @@ def main():
             (args.folder / name / "checkpoints/last/pretrained_model/train_config.json").read_text()
         )
         overall = json.loads(eval_info.read_text())["overall"]
+        policy = train["policy"]
         rows.append(
             {
                 "run": name,
-                "policy": train["policy"]["type"],
+                "policy": policy["type"],
                 "task": train["env"]["task"],
-                "down_dims": train["policy"]["down_dims"],
+                "down_dims": policy["down_dims"],
                 "steps": train["steps"],
                 "batch_size": train["batch_size"],
                 "seed": train["seed"],
@@ -48,10 +55,11 @@ def main():
                 "n_episodes": overall["n_episodes"],
                 "pc_success": overall["pc_success"],
                 "eval_s": overall["eval_s"],
+                **{key: policy[key] for key in SDP_SETTINGS if key in policy},
             }
         )
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(rows, indent=2) + "\n")
+    args.output.write_text(json.dumps({"provenance": provenance(), "runs": rows}, indent=2) + "\n")
     print(
         "| run | policy | task | steps | train s | success | episodes | eval s |\n|---|---|---|---|---|---|---|---|"
     )
