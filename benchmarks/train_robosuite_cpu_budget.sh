@@ -10,8 +10,9 @@
 #   TASK=lift DATASET_ROOT=~/data/robosuite_lift OUT=~/runs/robosuite STEPS=2000 bash benchmarks/train_robosuite_cpu_budget.sh
 #
 # TASK: lift or can (PickPlaceCan); RUNS (default "sdp ann"), SEED (1000), JOBS (2), TRAIN_ARGS extra
-# lerobot-train arguments for every run. The SDP recipes set threshold_stagger=0, norm_over_time=false
-# and condition_skip=false, with which docs/robosuite.md's table was measured.
+# lerobot-train arguments for every run. The SDP recipes train SDP's defaults; docs/robosuite.md's rows
+# without the levers add TRAIN_ARGS="--policy.threshold_stagger=0 --policy.norm_over_time=false
+# --policy.condition_skip=false".
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 : "${DATASET_ROOT:?set DATASET_ROOT to a dataset written by lerobot-sdp-robosuite-demos}"

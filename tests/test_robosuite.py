@@ -254,3 +254,12 @@ def test_robosuite_recipes_decode_to_the_env_type(recipe):
         section["dataset"]["repo_id"] == f"local/robosuite_{task.lower()}"
     )  # lerobot-sdp-robosuite-demos' default
     assert section["eval"]["use_async_envs"] is False
+    if (
+        section["policy"]["type"] == "sdp"
+    ):  # the recipes train SDP's defaults, as docs/robosuite.md measured them
+        from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
+
+        levers = ("threshold_stagger", "norm_over_time", "condition_skip")
+        assert {k: section["policy"].get(k, getattr(SpikingDiffusionConfig, k)) for k in levers} == {
+            k: getattr(SpikingDiffusionConfig, k) for k in levers
+        }
