@@ -254,9 +254,8 @@ def test_robosuite_recipes_decode_to_the_env_type(recipe):
         section["dataset"]["repo_id"] == f"local/robosuite_{task.lower()}"
     )  # lerobot-sdp-robosuite-demos' default
     assert section["eval"]["use_async_envs"] is False
-    if (
-        section["policy"]["type"] == "sdp"
-    ):  # the recipes train SDP's defaults, as docs/robosuite.md measured them
+    # the SDP recipes train SDP's defaults, as docs/robosuite.md measured them
+    if section["policy"]["type"] == "sdp":
         from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 
         levers = ("threshold_stagger", "norm_over_time", "condition_skip")
