@@ -5,7 +5,7 @@
 Reads, for each run NAME in the folder (as ``benchmarks/train_robosuite_cpu_budget.sh`` writes
 them): ``NAME/checkpoints/last/pretrained_model/train_config.json``, ``NAME.log`` (training wall
 time from LeRobot's progress bar), ``NAME.eval/eval_info.json``. Each row keeps the SDP settings
-that the recipes and the defaults differ in, so that a table says which it measured.
+its table's rows differ in, so that a table says which SDP it measured.
 """
 
 import argparse
@@ -15,7 +15,7 @@ from pathlib import Path
 
 from benchmarks.common import provenance
 
-# the SDP settings in which configs/sdp_robosuite_*.json differ from SDPConfig's defaults
+# the SDP settings in which docs/robosuite.md's rows differ (defaults, or without the levers)
 SDP_SETTINGS = ("snn_timesteps", "threshold_stagger", "norm_over_time", "condition_skip")
 
 
