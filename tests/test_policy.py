@@ -46,7 +46,7 @@ def test_defaults_are_the_pusht_lowdim_recipe():
     assert (cfg.kernel_size, cfg.n_groups, cfg.diffusion_step_embed_dim) == (5, 8, 256)
     assert (cfg.noise_scheduler_type, cfg.num_train_timesteps) == ("DDPM", 100)
     assert cfg.beta_schedule == "squaredcos_cap_v2" and cfg.clip_sample
-    # SDP's own training defaults (README "What makes SDP train")
+    # SDP's own training defaults (docs/research/training_choices.md)
     assert (cfg.prediction_type, cfg.optimizer_lr, cfg.threshold_lr) == ("sample", 1e-3, None)
     assert cfg.snn_timesteps == 4 and cfg.lif_tau == 0.25 and cfg.threshold_mode == "lcmt"
     assert cfg.threshold_init == 0.5 and cfg.surrogate == "atan" and cfg.surrogate_alpha is None

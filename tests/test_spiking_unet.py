@@ -123,7 +123,7 @@ def test_blocks_pass_binary_spikes_and_residual_sum_is_float_before_lif():
 def test_film_is_chi_et_al_scale_times_h_plus_bias():
     """The condition scales conv1's normalized output and shifts it: scale * h + bias, as in
     Chi et al.'s block, not (1 + scale) * h + bias, which measured about twice the held-out
-    action MSE (README "What makes SDP train"). With scale 0 the LIF sees only the bias, and
+    action MSE (docs/research/residual_block.md). With scale 0 the LIF sees only the bias, and
     with scale 1 and bias 0 it sees GN(conv1(x)) unchanged."""
     torch.manual_seed(0)
     config = small_config()
