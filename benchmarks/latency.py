@@ -1,16 +1,16 @@
 """Action-chunk latency for control: batch 1, p50 and p99, against the time a chunk's actions last.
 
     python -m benchmarks.latency                    # writes outputs/latency/latency.json
-    python -m benchmarks.latency --chunks 50 --sizes small --samplers DDIM-10 DDIM-4
+    python -m benchmarks.latency --chunks 50 --sizes small --samplers DDIM-10 DDIM-6
 
 On an idle machine, in one process: for each U-Net size of ``benchmarks.speed`` and each sampler
-(DDPM-100, DDIM-10, DDIM-4, DDIM-2) it generates ``--chunks`` action chunks (``--ddpm-chunks``
-for DDPM-100) at batch 1 for the ANN and for SDP at T_S in {1, 2, 4} (``predict_action_chunk``,
-``--threads`` torch threads), and reports the median and the 99th percentile (nearest rank), the ratio of SDP's median to the
-ANN's, and whether the p99 chunk fits the control budget ``n_action_steps / fps``: the time the
-chunk's executed actions last, inside which the next chunk must be ready (Push-T: 8 / 10 Hz =
-0.8 s). Untrained weights: on a CPU the arithmetic is dense whatever the spikes, so the time does
-not depend on training.
+(``--samplers``; by default DDPM-100, DDIM-10, DDIM-4, DDIM-2) it generates ``--chunks`` action
+chunks (``--ddpm-chunks`` for DDPM) at batch 1 for the ANN and for SDP at T_S in {1, 2, 4}
+(``predict_action_chunk``, ``--threads`` torch threads), and reports the median and the 99th
+percentile (nearest rank), the ratio of SDP's median to the ANN's, and whether the p99 chunk fits
+the control budget ``n_action_steps / fps``: the time the chunk's executed actions last, inside
+which the next chunk must be ready (Push-T: 8 / 10 Hz = 0.8 s). Untrained weights: on a CPU the
+arithmetic is dense whatever the spikes, so the time does not depend on training.
 """
 
 import argparse
@@ -25,8 +25,18 @@ from tqdm import tqdm
 from benchmarks.common import provenance
 from benchmarks.speed import SIZES, make_policy, set_sampler, train_batch
 
-SAMPLERS = [("DDPM", 100), ("DDIM", 10), ("DDIM", 4), ("DDIM", 2)]
+SAMPLERS = ["DDPM-100", "DDIM-10", "DDIM-4", "DDIM-2"]
 POLICIES = [("ann", 4), ("sdp", 1), ("sdp", 2), ("sdp", 4)]
+
+
+def sampler(name: str) -> tuple[str, int]:
+    """``"DDIM-6"`` -> ``("DDIM", 6)``: a LeRobot noise scheduler and its number of denoising steps."""
+    scheduler, _, steps = name.partition("-")
+    if scheduler not in ("DDPM", "DDIM") or not steps.isdigit() or int(steps) < 1:
+        raise argparse.ArgumentTypeError(
+            f"sampler {name!r}: expected DDPM-<steps> or DDIM-<steps>, e.g. DDIM-10"
+        )
+    return scheduler, int(steps)
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -54,8 +64,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--chunks", type=int, default=50, help="chunks per row of the DDIM samplers")
     parser.add_argument("--ddpm-chunks", type=int, default=20, help="chunks per DDPM-100 row (10x slower)")
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
-    names = [f"{scheduler}-{steps}" for scheduler, steps in SAMPLERS]
-    parser.add_argument("--samplers", nargs="+", default=names, choices=names)
+    parser.add_argument(
+        "--samplers",
+        nargs="+",
+        type=sampler,
+        default=[sampler(s) for s in SAMPLERS],
+        help="DDPM-<k> or DDIM-<k>",
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--fps", type=float, default=10.0, help="control rate (Push-T: 10 Hz)")
     parser.add_argument("--output", type=Path, default=Path("outputs/latency/latency.json"))
@@ -64,8 +79,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--chunks and --ddpm-chunks must be >= 1, got {args.chunks} and {args.ddpm_chunks}")
     torch.set_num_threads(args.threads)
     rows = []
-    samplers = [s for s in SAMPLERS if f"{s[0]}-{s[1]}" in args.samplers]
-    jobs = [(size, kind, ts, s) for size in args.sizes for kind, ts in POLICIES for s in samplers]
+    jobs = [(size, kind, ts, s) for size in args.sizes for kind, ts in POLICIES for s in args.samplers]
     for size, kind, ts, (scheduler, steps) in tqdm(jobs, desc="policies x samplers"):
         dims, embed = SIZES[size]
         policy = make_policy(kind, dims, embed, "cpu", snn_timesteps=ts)
