@@ -107,8 +107,12 @@ def make_config(kind: str, features: dict, args, overrides: dict):
     return SpikingDiffusionConfig(**{**common, **overrides})
 
 
-def load_split(meta: LeRobotDatasetMetadata, config, episodes: list[int]) -> dict[str, torch.Tensor]:
-    """Every frame of ``episodes`` with its observation/action windows, normalized, in memory."""
+def load_split(
+    meta: LeRobotDatasetMetadata, config, episodes: list[int], drop_last: int = 0
+) -> dict[str, torch.Tensor]:
+    """The frames of ``episodes`` with their observation/action windows, normalized, in memory;
+    without the last ``drop_last`` frames of each episode, as ``lerobot-train``'s sampler leaves
+    out ``drop_n_last_frames`` (windows whose actions run mostly past the episode's end)."""
     dataset = LeRobotDataset(
         meta.repo_id,
         root=meta.root,
@@ -118,11 +122,13 @@ def load_split(meta: LeRobotDatasetMetadata, config, episodes: list[int]) -> dic
     preprocessor, _ = make_pre_post_processors(config, dataset_stats=meta.stats)
     keys = [*config.input_features, "action", "action_is_pad"]
     parts = {k: [] for k in keys}
+    lengths = torch.as_tensor(meta.episodes["length"])
     loader = torch.utils.data.DataLoader(dataset, batch_size=512, num_workers=2)
     for batch in tqdm(loader, desc=f"loading episodes {episodes[0]}-{episodes[-1]}"):
+        keep = batch["frame_index"] < lengths[batch["episode_index"]] - drop_last
         batch = preprocessor(batch)
         for k in keys:
-            parts[k].append(batch[k])
+            parts[k].append(batch[k][keep])
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
@@ -308,7 +314,7 @@ def main(
     features = dataset_to_policy_features(meta.features)
     features = {k: f for k, f in features.items() if k in KEYS}
     reference = make_config("sdp", features, args, {})
-    train = load_split(meta, reference, list(range(0, 196)))
+    train = load_split(meta, reference, list(range(0, 196)), drop_last=reference.drop_n_last_frames)
     held_out = load_split(meta, reference, list(range(196, meta.total_episodes)))
     print(f"{len(train['action'])} training frames, {len(held_out['action'])} held-out frames in memory")
     DATA.update(args=args, features=features, stats=meta.stats, train=train, held_out=held_out)
