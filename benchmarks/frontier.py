@@ -283,7 +283,11 @@ def label(name: str) -> str:
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
-    """Each metric (rows of panels) against energy per chunk at each pricing (columns)."""
+    """Each metric (rows of panels) against energy per chunk at each pricing (columns).
+
+    Each family's Pareto frontier is drawn as a line and its points are labelled; the points
+    off it are drawn faint and left unlabelled, so that the labels stay legible.
+    """
     import matplotlib
     import matplotlib.ticker
 
@@ -307,14 +311,19 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
                 front = pareto(members, preset, metric)
                 xs = [r["energy_uJ_per_chunk"][preset] for r in front]
                 ax.plot(xs, [r[metric] for r in front], color=color, lw=1, alpha=0.6)
-                for i, r in enumerate(members):
+                for i, r in enumerate(front):
                     x, y = r["energy_uJ_per_chunk"][preset], r[metric]
-                    lo, hi = r[f"{metric}_range"]
-                    ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="o", color=color, ms=5, capsize=2)
                     # points of one family often sit at one energy; SDP's sit by the ANN's: below them
-                    offset = (4, (3 if fam.startswith("ANN") else -11) - 8 * (i % 3))
+                    offset = (4, (3 if fam.startswith("ANN") else -11) - 8 * (i % 2))
                     ax.annotate(
                         label(r["name"]), (x, y), fontsize=6, xytext=offset, textcoords="offset points"
+                    )
+                for r in members:  # points off the frontier stay unlabelled and faint: the table names them
+                    x, y = r["energy_uJ_per_chunk"][preset], r[metric]
+                    lo, hi = r[f"{metric}_range"]
+                    alpha = 1.0 if r in front else 0.35
+                    ax.errorbar(
+                        x, y, yerr=[[y - lo], [hi - y]], fmt="o", color=color, ms=5, capsize=2, alpha=alpha
                     )
                 ax.plot([], [], "o-", color=color, label=fam)
             ax.set_xscale("log")
