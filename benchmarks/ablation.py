@@ -165,7 +165,8 @@ def run_variant(name: str, spec: str | None = None, init=None, extra=None) -> di
     )
     curve, start = [], time.perf_counter()
     policy.train()
-    for step in range(1, args.steps + 1):
+    progress = tqdm(range(1, args.steps + 1), desc=f"training {name}"[:60], mininterval=30)
+    for step in progress:
         idx = torch.randint(n_train, (args.batch_size,), generator=data_gen)
         loss, _ = policy.forward({k: v[idx] for k, v in train.items()})
         optimizer.zero_grad()
@@ -181,6 +182,7 @@ def run_variant(name: str, spec: str | None = None, init=None, extra=None) -> di
             ema.step(policy.parameters())
         if step % 50 == 0 or step == args.steps:
             curve.append({"step": step, "loss": loss.item()})
+            progress.set_postfix(loss=f"{curve[-1]['loss']:.4f}", refresh=False)
     train_s = time.perf_counter() - start
     result = {
         "name": name,
