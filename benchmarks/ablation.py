@@ -80,6 +80,18 @@ def parse_variant(spec: str) -> tuple[str, dict]:
     return kind, overrides
 
 
+def progress_label(name: str) -> str:
+    """A variant's name with each path value cut to its last two parts: the overrides that tell
+    variants apart (a spike target after a teacher's path) stay on the progress bar's line."""
+    words = []
+    for word in name.split():
+        key, sep, value = word.partition("=")
+        if sep and "/" in value:
+            value = "/".join(Path(value).parts[-2:])
+        words.append(key + sep + value)
+    return " ".join(words)
+
+
 def make_config(kind: str, features: dict, args, overrides: dict):
     common = dict(
         input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
@@ -165,7 +177,7 @@ def run_variant(name: str, spec: str | None = None, init=None, extra=None) -> di
     )
     curve, start = [], time.perf_counter()
     policy.train()
-    progress = tqdm(range(1, args.steps + 1), desc=f"training {name}"[:60], mininterval=30)
+    progress = tqdm(range(1, args.steps + 1), desc=f"training {progress_label(name)}", mininterval=30)
     for step in progress:
         idx = torch.randint(n_train, (args.batch_size,), generator=data_gen)
         loss, _ = policy.forward({k: v[idx] for k, v in train.items()})
