@@ -11,12 +11,13 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
 * a new policy may start from an ANN checkpoint's weights (``init_from``);
 * ``get_optim_params`` puts the LCMT parameters in their own optimizer group
   (``threshold_lr``, no weight decay);
-* observations that are missing, of the wrong shape or dtype, or hold NaN or inf, and
-  non-finite generated actions, raise naming the key instead of reaching a robot;
+* observations that are missing, empty, of the wrong shape or dtype, or hold NaN or inf, and
+  non-finite generated actions, raise naming the key instead of reaching a robot; raw values
+  are accepted, as by LeRobot's ``diffusion`` (normalizing is the preprocessor's work);
 * ``from_pretrained`` refuses checkpoints that are not ``"sdp"``, unreadable (truncated)
-  weight files and weights that do not fit the configured architecture, naming the file
+  weight files, weights that do not fit the configured architecture, naming the file
   and the missing, unexpected or mis-shaped keys (LeRobot's own loader is ``strict=False``
-  and would run half-loaded).
+  and would run half-loaded), and a saved normalizer without a feature's statistics.
 """
 
 import json
@@ -26,7 +27,6 @@ from pathlib import Path
 import torch
 from huggingface_hub import ModelCard
 from huggingface_hub.errors import HFValidationError
-from lerobot.configs.types import NormalizationMode
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_IMAGES
@@ -37,12 +37,9 @@ from torch import Tensor
 
 from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 from lerobot_sdp.model_card import make_model_card
+from lerobot_sdp.processor_sdp import check_saved_normalizer
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
 from lerobot_sdp.teacher import load_teacher, warm_start
-
-# Normalized observations lie in [-1, 1] on the training data (MIN_MAX) or within a few standard
-# deviations (MEAN_STD); a magnitude above this is a feature the preprocessor did not normalize.
-NORMALIZED_LIMIT = 100.0
 
 # Set while from_pretrained builds the policy: the checkpoint's weights replace any warm start.
 _LOADING_CHECKPOINT = ContextVar("sdp_loading_checkpoint", default=False)
@@ -219,10 +216,19 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
 
     def _check_observation(self, batch: dict[str, Tensor], history: bool, training: bool = False) -> None:
         """Every input feature present as a tensor of the weights' dtype, shaped (batch,
-        n_obs_steps, *shape) with ``history`` or (batch, *shape) without, free of NaN and inf,
-        and, where normalized, within ``NORMALIZED_LIMIT``: a clear error naming the key, not a
-        shape error deep in the U-Net, a NaN action or an action from raw values."""
+        n_obs_steps, *shape) with ``history`` or (batch, *shape) without, at least one sample in
+        the batch, free of NaN and inf: a clear error naming the key, not a shape error deep in
+        the U-Net or a NaN action. Values are not judged by their size: the policy takes raw or
+        normalized tensors, as LeRobot's ``diffusion`` does (the preprocessor normalizes, and
+        warns of observations far outside the training data, :mod:`lerobot_sdp.processor_sdp`)."""
         dtype = self.diffusion.unet.decoder.conv.weight.dtype
+        if training and "action_is_pad" not in batch:
+            raise KeyError(
+                "`action_is_pad` is missing from the training batch: the loss masks the actions past an "
+                "episode's end with it. LeRobotDataset adds it with the policy's `action_delta_indices` "
+                "(lerobot-train does); a hand-made batch needs a boolean (batch, horizon) tensor, all "
+                "False where every action is real."
+            )
         keys = [*self.config.input_features, *([ACTION] if training else [])]
         for key in keys:
             if key not in batch:
@@ -249,22 +255,13 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 )
             if value.dtype != dtype:
                 raise TypeError(f"`{key}` has dtype {value.dtype}; the policy expects {dtype}.")
+            if value.shape[0] == 0:
+                what = "to train on" if training else "to generate an action for"
+                raise ValueError(f"`{key}` holds an empty batch (batch size 0): there is nothing {what}.")
             if not torch.isfinite(value).all():
                 bad = (~torch.isfinite(value)).nonzero()[0].tolist()
                 what = "to train on it" if training else "to generate an action"
                 raise ValueError(f"`{key}` contains NaN or inf (first at index {bad}); refusing {what}.")
-            mode = self.config.normalization_mapping.get(
-                self.config.input_features[key].type.value if key != ACTION else "ACTION"
-            )
-            if mode not in (None, NormalizationMode.IDENTITY) and value.abs().max() > NORMALIZED_LIMIT:
-                index = (value.abs() > NORMALIZED_LIMIT).nonzero()[0].tolist()
-                raise ValueError(
-                    f"`{key}` reaches the policy with |value| {value[tuple(index)].item():.4g} at index {index}, "
-                    f"above {NORMALIZED_LIMIT:g}: {mode.value} normalization puts the training data within a few "
-                    "units, so this observation was not normalized. Does the preprocessor's normalizer have "
-                    f"statistics for `{key}`? Recompute them from the dataset (lerobot-train saves them "
-                    "with the checkpoint)."
-                )
 
     def _check_batch_size(self, batch: dict[str, Tensor]) -> None:
         """The observation's batch is the one whose history and actions are queued."""
@@ -280,7 +277,9 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):
         """LeRobot's loader, with errors that name the checkpoint: a path that is neither a folder
-        nor a Hub repo id, and a damaged ``config.json``. ``init_from`` is not read."""
+        nor a Hub repo id, a damaged ``config.json``, and a saved normalizer that lacks a feature's
+        statistics or holds them in another shape (:func:`~lerobot_sdp.processor_sdp.check_saved_normalizer`:
+        LeRobot loads the preprocessor from the same place). ``init_from`` is not read."""
         loading = _LOADING_CHECKPOINT.set(True)
         try:
             policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
@@ -296,6 +295,10 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             ) from e
         finally:
             _LOADING_CHECKPOINT.reset(loading)
+        hub_kwargs = {
+            k: kwargs[k] for k in ("revision", "cache_dir", "token", "local_files_only") if k in kwargs
+        }
+        check_saved_normalizer(policy.config, pretrained_name_or_path, **hub_kwargs)
         if Path(pretrained_name_or_path).is_dir():  # where generate_model_card looks for energy.json
             policy.checkpoint_folder = Path(pretrained_name_or_path)
         return policy

@@ -2,15 +2,28 @@
 
 Pre: rename, add batch dim, check the observation (:class:`ObservationCheckStep`), move to
 device, normalize (MIN_MAX for STATE, ENV and ACTION by default, see
-``SpikingDiffusionConfig.normalization_mapping``). Post: unnormalize actions, move to CPU. The dataset statistics are checked first: a feature without them would
-reach the network unnormalized, and a constant observation would be scaled by about 1e8.
+``SpikingDiffusionConfig.normalization_mapping``), warn of observations far outside the training
+data (:class:`OutOfRangeWarningStep`). Post: unnormalize actions, move to CPU.
+
+A missing normalization is caught where it happens, in the normalizer's statistics: when the
+processors are built from a dataset's statistics (:func:`check_normalization_stats`: a feature
+without them would reach the network unnormalized, and a constant observation would be scaled
+by about 1e8), and when a checkpoint's saved normalizer is loaded
+(:func:`check_saved_normalizer`, which ``SpikingDiffusionPolicy.from_pretrained`` runs). An
+observation is never judged by its size: a dimension that barely moved in the demonstrations
+normalizes far outside [-1, 1] when it moves at run time, and the policy still acts on it.
 """
 
+import json
+import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
-from lerobot.configs.types import NormalizationMode
+from huggingface_hub import hf_hub_download
+from huggingface_hub.errors import EntryNotFoundError, HFValidationError, LocalEntryNotFoundError
+from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.processor import (
     ObservationProcessorStep,
     PolicyAction,
@@ -19,6 +32,9 @@ from lerobot.processor import (
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
+from lerobot.utils.constants import POLICY_PREPROCESSOR_DEFAULT_NAME
+from safetensors import SafetensorError
+from safetensors.torch import load_file
 
 from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 
@@ -26,37 +42,44 @@ STATS_NEEDED = {NormalizationMode.MIN_MAX: ("min", "max"), NormalizationMode.MEA
 
 
 def check_normalization_stats(
-    config: SpikingDiffusionConfig, dataset_stats: dict[str, dict[str, Any]]
+    config: SpikingDiffusionConfig,
+    stats: dict[str, dict[str, Any]],
+    source: str = "the dataset statistics",
+    from_dataset: bool = True,
 ) -> None:
-    """Every normalized feature has the statistics its mode needs, and every observation a spread above zero."""
+    """Every normalized feature has the statistics its mode needs, of a shape that fits the feature,
+    and (``from_dataset``) every observation a spread above zero. ``source`` names the statistics in
+    the error: the dataset's when the processors are built, a saved normalizer's when loaded."""
     features = {**config.input_features, **config.output_features}
     for key, feature in features.items():
         mode = config.normalization_mapping.get(feature.type.value, NormalizationMode.IDENTITY)
         if mode not in STATS_NEEDED:
             continue
-        stats = dataset_stats.get(key) or {}
-        missing = [name for name in STATS_NEEDED[mode] if name not in stats]
+        key_stats = stats.get(key) or {}
+        missing = [name for name in STATS_NEEDED[mode] if name not in key_stats]
         if missing:
             raise ValueError(
-                f"the dataset statistics have no {missing} for `{key}`, which {mode.value} normalization "
+                f"{source} have no {missing} for `{key}`, which {mode.value} normalization "
                 "needs: it would reach the network unnormalized. Recompute the dataset's statistics, or map "
                 f"its type {feature.type.value!r} to IDENTITY in `normalization_mapping`."
             )
         for name in STATS_NEEDED[mode]:
-            shape = tuple(torch.as_tensor(stats[name]).shape)
+            shape = tuple(torch.as_tensor(key_stats[name]).shape)
             try:
                 fits = torch.broadcast_shapes(shape, tuple(feature.shape)) == tuple(feature.shape)
             except RuntimeError:
                 fits = False
             if not fits:
                 raise ValueError(
-                    f"the dataset statistics' `{name}` of `{key}` has shape {shape}, which does not fit the "
+                    f"{source}' `{name}` of `{key}` has shape {shape}, which does not fit the "
                     f"feature's shape {tuple(feature.shape)}: they were computed for other data."
                 )
+        if not from_dataset:
+            continue
         if mode is NormalizationMode.MIN_MAX:
-            spread = torch.as_tensor(stats["max"]) - torch.as_tensor(stats["min"])
+            spread = torch.as_tensor(key_stats["max"]) - torch.as_tensor(key_stats["min"])
         else:
-            spread = torch.as_tensor(stats["std"])
+            spread = torch.as_tensor(key_stats["std"])
         constant = (spread.double() <= 1e-6).nonzero()
         # a constant action dimension is harmless (generated and unnormalized as that constant);
         # a constant observation dimension that changes at run time is scaled by about 1e8
@@ -68,6 +91,98 @@ def check_normalization_stats(
                 "network scaled by about 1e8. Drop that feature, or map its type "
                 f"{feature.type.value!r} to IDENTITY in `normalization_mapping`."
             )
+
+
+def _checkpoint_file(path: str | Path, filename: str, **hub_kwargs) -> Path | None:
+    """``filename`` of the checkpoint at ``path`` (a folder, or a Hub repo id resolved as
+    ``from_pretrained`` resolves it, the local cache included), or None where it has none."""
+    if Path(path).is_dir():
+        file = Path(path) / filename
+        return file if file.is_file() else None
+    try:
+        return Path(hf_hub_download(str(path), filename, **hub_kwargs))
+    except (EntryNotFoundError, LocalEntryNotFoundError, HFValidationError, OSError):
+        return None
+
+
+def check_saved_normalizer(config: SpikingDiffusionConfig, path: str | Path, **hub_kwargs) -> None:
+    """The normalizer saved with the checkpoint at ``path`` holds the statistics of every normalized
+    feature of ``config``, each of a shape that fits it (:func:`check_normalization_stats`).
+
+    LeRobot's normalizer passes a feature it has no statistics for through raw, and fails on
+    statistics of another shape with a bare broadcasting error at the first observation. A
+    checkpoint saved without a preprocessor (``save_pretrained`` alone) has nothing to check.
+    """
+    pipeline_file = _checkpoint_file(path, f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", **hub_kwargs)
+    if pipeline_file is None:
+        return
+    try:
+        steps = json.loads(pipeline_file.read_text()).get("steps", [])
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise ValueError(f"{pipeline_file} is not a LeRobot processor pipeline ({e}).") from e
+    for step in steps:
+        if step.get("registry_name") != "normalizer_processor" or not step.get("state_file"):
+            continue
+        state_file = _checkpoint_file(path, step["state_file"], **hub_kwargs)
+        if state_file is None:
+            raise FileNotFoundError(
+                f"the preprocessor of {path} names the normalizer state {step['state_file']}, which is not "
+                "there: the checkpoint is incomplete; save or download it again."
+            )
+        try:
+            flat = load_file(state_file)
+        except (SafetensorError, OSError) as e:
+            raise ValueError(f"cannot read the normalizer state {state_file}: {e}") from e
+        stats: dict[str, dict[str, torch.Tensor]] = {}
+        for flat_key, tensor in flat.items():
+            key, name = flat_key.rsplit(".", 1)
+            stats.setdefault(key, {})[name] = tensor
+        check_normalization_stats(
+            config, stats, source=f"the saved normalizer statistics ({state_file})", from_dataset=False
+        )
+
+
+# The training data normalize to [-1, 1] (MIN_MAX) or to a few standard deviations (MEAN_STD).
+OUT_OF_RANGE = 10.0
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="sdp_out_of_range_warning")
+class OutOfRangeWarningStep(ObservationProcessorStep):
+    """After the normalizer: a warning, once per feature, for a normalized observation more than
+    :data:`OUT_OF_RANGE` from the training data's range. Never an error: the value is valid and the
+    policy acts on it, but it extrapolates there. A robot joint held still in every demonstration
+    and then moved is the usual cause. ``features`` maps each non-image observation key to its
+    normalization mode."""
+
+    features: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self._warned: set[str] = set()
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        for key in self.features.keys() - self._warned:
+            value = observation.get(key)
+            if not isinstance(value, torch.Tensor) or value.numel() == 0:
+                continue
+            far = value.abs() > OUT_OF_RANGE
+            if not far.any():
+                continue
+            index = far.nonzero()[0].tolist()
+            self._warned.add(key)
+            logging.getLogger(__name__).warning(
+                f"`{key}` is {value[tuple(index)].item():.4g} at index {index} after {self.features[key]} "
+                f"normalization, more than {OUT_OF_RANGE:g} from the training data's range: the policy "
+                "extrapolates there. A dimension that barely moved in the demonstrations magnifies any "
+                "change at run time. (Warned once per feature.)"
+            )
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {"features": self.features}
+
+    def transform_features(self, features):
+        return features
 
 
 @dataclass
@@ -117,7 +232,20 @@ def make_sdp_pre_post_processors(
         check_normalization_stats(config, dataset_stats)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     check = ObservationCheckStep({key: list(ft.shape) for key, ft in config.input_features.items()})
+    modes = {
+        key: config.normalization_mapping.get(ft.type.value)
+        for key, ft in config.input_features.items()
+        if ft.type is not FeatureType.VISUAL
+    }
+    warn = OutOfRangeWarningStep({key: mode.value for key, mode in modes.items() if mode in STATS_NEEDED})
     return make_policy_processor_pipelines(
-        input_steps=[steps.rename_observations, steps.add_batch_dim, check, steps.to_device, steps.normalize],
+        input_steps=[
+            steps.rename_observations,
+            steps.add_batch_dim,
+            check,
+            steps.to_device,
+            steps.normalize,
+            warn,
+        ],
         output_steps=[steps.unnormalize, steps.to_cpu],
     )

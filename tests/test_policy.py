@@ -1,6 +1,7 @@
 """SDP through LeRobot's policy API: config validation, queues, save/load, Hub, bad input."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -180,34 +181,121 @@ def test_the_preprocessor_names_an_observation_of_the_wrong_width_also_after_loa
         make_pre_post_processors(cfg, dataset_stats=bad_shape)
 
 
-def test_an_observation_a_loaded_preprocessor_left_unnormalized_is_refused(tmp_path):
-    """A saved normalizer state without a feature's statistics passes it through raw (LeRobot's
-    normalizer skips keys it has no stats for); the policy refuses it rather than act on it."""
-    cfg = small_config()
-    stats = {
+def _stats():
+    return {
         k: {"min": torch.zeros(ft.shape), "max": torch.ones(ft.shape) * 512}
         for k, ft in {**PUSHT_FEATURES, **ACTION_FEATURES}.items()
     }
-    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
-    pre.save_pretrained(tmp_path)
-    post.save_pretrained(tmp_path)
-    (state_file,) = tmp_path.glob("policy_preprocessor_*normalizer*.safetensors")
+
+
+def _save_with_processors(policy, folder, stats=None):
+    """A checkpoint folder as lerobot-train leaves it: weights, config and both processors."""
+    policy.save_pretrained(folder)
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats or _stats())
+    pre.save_pretrained(folder)
+    post.save_pretrained(folder)
+    (state_file,) = Path(folder).glob("policy_preprocessor_*normalizer*.safetensors")
+    return state_file
+
+
+def test_a_saved_normalizer_without_a_features_statistics_is_refused_at_load(tmp_path, monkeypatch):
+    """LeRobot's normalizer passes a key it has no statistics for through raw; the checkpoint that
+    holds such a normalizer is refused when the policy loads, naming the key and the file, also
+    from a Hub repo id."""
+    state_file = _save_with_processors(_policy(), tmp_path / "ckpt")
     state = load_file(state_file)
     save_file({k: v for k, v in state.items() if "environment_state" not in k}, state_file)
-    loaded, _ = make_pre_post_processors(cfg, pretrained_path=str(tmp_path))
+    match = r"saved normalizer statistics \(.*normalizer_processor\.safetensors\) have no \['min', 'max'\] for `observation.environment_state`"
+    with pytest.raises(ValueError, match=match):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path / "ckpt")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    publish_to_cache(tmp_path / "ckpt", "someuser/broken-sdp", tmp_path / "hub")
+    with pytest.raises(ValueError, match="have no \\['min', 'max'\\] for `observation.environment_state`"):
+        SpikingDiffusionPolicy.from_pretrained("someuser/broken-sdp", cache_dir=tmp_path / "hub")
+
+
+def test_saved_normalizer_statistics_of_the_wrong_shape_are_named_at_load(tmp_path):
+    """Not LeRobot's `The size of tensor a (2) must match the size of tensor b (3)` at the first observation."""
+    state_file = _save_with_processors(_policy(), tmp_path)
+    state = load_file(state_file)
+    state["observation.state.min"] = torch.zeros(3)
+    save_file(state, state_file)
+    with pytest.raises(
+        ValueError,
+        match=r"statistics \(.*\)' `min` of `observation.state` has shape \(3,\), which does not fit the feature's shape \(2,\)",
+    ):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path)
+
+
+def test_a_checkpoint_with_its_processors_loads_and_acts_the_same(tmp_path):
     policy = _policy()
     policy.eval()
-    raw = {"observation.environment_state": torch.full((16,), 300.0), "observation.state": torch.zeros(2)}
-    with pytest.raises(
-        ValueError, match=r"`observation.environment_state` reaches the policy with \|value\| 300"
-    ):
-        policy.select_action(loaded(raw))
-    ok = pre({"observation.environment_state": torch.full((16,), 300.0), "observation.state": torch.zeros(2)})
-    assert torch.isfinite(policy.select_action(ok)).all()  # the same observation, normalized
+    expected = _chunk(policy)
+    _save_with_processors(policy, tmp_path)
+    assert torch.equal(_chunk(SpikingDiffusionPolicy.from_pretrained(tmp_path)), expected)
+
+
+def test_the_policy_takes_raw_tensors_as_lerobots_diffusion_does():
+    """LeRobot's generic policy test calls forward and select_action on raw dataset values."""
+    policy = _policy()
     batch = pusht_batch()
-    batch["observation.state"] = batch["observation.state"] * 512  # training on raw values, too
+    for key in ("observation.state", "observation.environment_state", "action"):
+        batch[key] = (batch[key] + 1) * 256  # pixels, as the dataset stores them
     policy.train()
-    with pytest.raises(ValueError, match=r"`observation.state` reaches the policy"):
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+    policy.eval()
+    raw = {
+        "observation.state": torch.full((1, 2), 236.0),
+        "observation.environment_state": torch.full((1, 16), 300.0),
+    }
+    assert torch.isfinite(policy.select_action(raw)).all()
+
+
+def test_an_observation_far_outside_the_training_range_warns_once_and_is_acted_on(caplog):
+    """A state dimension the demonstrations barely moved normalizes far outside [-1, 1] when it
+    moves at run time (robosuite Lift: -101.6). That is valid: a warning, never an error."""
+    stats = _stats()
+    stats["observation.state"] = {"min": torch.tensor([0.0, 100.0]), "max": torch.tensor([512.0, 100.002])}
+    pre, _ = make_pre_post_processors(small_config(), dataset_stats=stats)
+    policy = _policy()
+    policy.eval()
+    moved = {
+        "observation.state": torch.tensor([256.0, 99.9]),
+        "observation.environment_state": torch.zeros(16),
+    }
+    with caplog.at_level("WARNING", logger="lerobot_sdp.processor_sdp"):
+        for _ in range(3):
+            normalized = pre(moved)
+            assert normalized["observation.state"][0, 1].item() == pytest.approx(-101, rel=0.01)
+            assert torch.isfinite(policy.select_action(normalized)).all()
+    warnings = [r.getMessage() for r in caplog.records if "extrapolates" in r.getMessage()]
+    assert len(warnings) == 1
+    assert re.search(
+        r"`observation.state` is -10\d\.?\d* at index \[0, 1\] after MIN_MAX normalization", warnings[0]
+    )
+
+
+def test_an_empty_batch_is_named():
+    """Not `max(): Expected reduction dim to be specified`."""
+    policy = _policy()
+    policy.eval()
+    empty = {k: v[:0] for k, v in _obs().items()}
+    with pytest.raises(ValueError, match=r"`observation.state` holds an empty batch \(batch size 0\)"):
+        policy.select_action(empty)
+    batch = {k: v[:0] for k, v in pusht_batch().items()}
+    policy.train()
+    with pytest.raises(ValueError, match=r"empty batch \(batch size 0\): there is nothing to train on"):
+        policy.forward(batch)
+
+
+def test_a_training_batch_without_action_is_pad_is_named():
+    """Not LeRobot's bare `AssertionError`."""
+    policy = _policy()
+    policy.train()
+    batch = pusht_batch()
+    del batch["action_is_pad"]
+    with pytest.raises(KeyError, match=r"`action_is_pad` is missing from the training batch"):
         policy.forward(batch)
 
 
