@@ -11,7 +11,8 @@
 # --policy.lif_tau=1.0). Each run is a recipe of configs/ plus --policy.* overrides: the ablations are
 # one-field changes of configs/sdp_pusht_keypoints.json. The ANN recipe matches SDP's training choices
 # (sample prediction, lr 1e-3).
-# Each run is then evaluated with lerobot-eval: EVAL_EPISODES (50) Push-T episodes, DDPM-100, seed 1000,
+# Each run is then evaluated with lerobot-eval: EVAL_EPISODES (50) Push-T episodes, with the recipe's sampler
+# (DDIM-10; the results' DDPM-100 runs predate that default: --policy.noise_scheduler_type=DDPM), seed 1000,
 # written to "$OUT/$name.eval/eval_info.json" (EVAL_EPISODES=0 skips it).
 #
 # Convert the dataset first: lerobot-sdp-convert-pusht ZARR --root "$DATASET_ROOT".

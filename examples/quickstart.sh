@@ -6,8 +6,8 @@
 #
 # Creates .venv (Python 3.12 through pyenv) if it is missing, installs this package, converts the
 # demonstrations to outputs/data/pusht_keypoints, trains SDP for STEPS steps with a small U-Net,
-# evaluates it on EPISODES gym-pusht episodes with DDIM-10 (videos of the first ones), and runs the
-# energy report on dataset frames. About 15 minutes on 2 CPU cores after the install.
+# evaluates it on EPISODES gym-pusht episodes with its default sampler, DDIM-10 (videos of the
+# first ones), and runs the energy report on dataset frames. About 15 minutes on 2 CPU cores after the install.
 #
 # The budget is one variable away (each of STEPS, EPISODES, DOWN_DIMS, EMBED, BATCH also overrides):
 #   BUDGET=cpu bash examples/quickstart.sh      # the CPU budget of docs/results.md: 3000 steps, 50 episodes
@@ -47,13 +47,12 @@ lerobot-train --config_path=configs/sdp_pusht_keypoints.json \
 
 MODEL="$RUN/checkpoints/last/pretrained_model"
 lerobot-eval --policy.path="$MODEL" \
-  --policy.noise_scheduler_type=DDIM --policy.num_inference_steps=10 \
   --env.type=pusht --env.obs_type=environment_state_agent_pos \
   --eval.n_episodes="$EPISODES" --eval.batch_size="$EPISODES" --eval.use_async_envs=false --seed=1000 \
   --output_dir="$EVAL"
 
 lerobot-sdp-energy --policy.path="$MODEL" --dataset.repo_id=local/pusht_keypoints --dataset.root="$DATA" \
-  --num-inference-steps 10 --n-batches 1 --batch-size 32 --output-dir "$EVAL/energy"
+  --n-batches 1 --batch-size 32 --output-dir "$EVAL/energy"
 
 python - "$EVAL" <<'EOF'
 import json, sys

@@ -23,14 +23,20 @@ class SpikingDiffusionConfig(DiffusionConfig):
     encoders, noise scheduler, optimizer, ...); only the U-Net denoiser is spiking. The
     defaults are the paper's Push-T low-dimensional recipe (Chi et al.'s UNet low-dim
     setting): ``n_obs_steps=2, horizon=16, n_action_steps=8, down_dims=(256, 512, 1024),
-    kernel_size=5, n_groups=8, diffusion_step_embed_dim=256``, DDPM with 100 train steps,
-    ``squaredcos_cap_v2`` and clipped samples. Two defaults differ from ``DiffusionConfig``
-    so that nothing needs the network or leaves inputs unscaled:
+    kernel_size=5, n_groups=8, diffusion_step_embed_dim=256``, 100 diffusion steps in training,
+    ``squaredcos_cap_v2`` and clipped samples. Three defaults differ from ``DiffusionConfig``
+    so that nothing needs the network or leaves inputs unscaled, and the sampler is the measured
+    one:
 
     * ``normalization_mapping`` also maps ``"ENV"`` to MIN_MAX, so
       ``observation.environment_state`` (Push-T keypoints in pixels) reaches the network in
       [-1, 1], as in Chi et al. An ANN baseline should pass the same mapping.
     * ``pretrained_backbone_weights=None``: no ImageNet download for image inputs.
+    * ``noise_scheduler_type="DDIM"`` with ``num_inference_steps=10``: at inference, 10 DDIM
+      steps over the 100 trained ones, which covered more of Push-T than DDPM's 100 steps for SDP
+      and the ANN alike, at a tenth of the energy and time per chunk (docs/results.md). Training
+      is the same under either scheduler: both add noise with the same schedule over the
+      ``num_train_timesteps`` steps. A checkpoint saved with DDPM keeps its sampler.
 
     Six defaults differ from the paper; without them SDP learns far less on the real Push-T
     data (``docs/research/``):
@@ -123,6 +129,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
         }
     )
     pretrained_backbone_weights: str | None = None
+    noise_scheduler_type: str = "DDIM"
+    num_inference_steps: int | None = 10
     prediction_type: str = "sample"
     optimizer_lr: float = 1e-3
 

@@ -45,19 +45,19 @@ With it installed, LeRobot finds it by itself (`--policy.path=...`, `--policy.ty
 | Prediction type | `{{ sdp.prediction_type }}` |
 | Threshold stagger / norm over time / condition skip | {{ sdp.levers }} |
 | Horizon / executed actions / observation steps | {{ sdp.horizon }} / {{ sdp.n_action_steps }} / {{ sdp.n_obs_steps }} |
-| Denoising steps at inference | {{ sdp.sampler }} |
+| Sampler at inference | {{ sdp.sampler }} |
 {% if energy %}
 **Energy per action chunk** (`lerobot-sdp-energy`, {{ energy.preset }}, 45 nm arithmetic only, \
 {{ energy.steps }} denoising steps, {{ energy.n_samples }} samples): \
 SDP {{ energy.snn }} uJ against {{ energy.ann }} uJ for the ANN U-Net of the same widths \
 ({{ energy.reduction }}% less); mean input firing rate {{ energy.rate }}.
 {% endif %}
-Evaluate it in simulation (here Push-T, `pip install "lerobot[pusht]"`):
+Evaluate it in simulation ({{ sdp.env_name }}; the policy samples with {{ sdp.sampler }}, as configured):
 
 ```bash
 lerobot-eval --policy.path={{ policy_repo_id | default("<hf_user>/<policy_repo_id>", true) }} \\
-  --env.type=pusht --eval.n_episodes=50 --eval.batch_size=10 --eval.use_async_envs=false \\
-  --policy.noise_scheduler_type=DDIM --policy.num_inference_steps=10
+  {{ sdp.env_flags }} \\
+  --eval.n_episodes=50 --eval.batch_size=10 --eval.use_async_envs=false
 ```
 
 Measure its energy with `lerobot-sdp-energy --policy.path=... --output-dir <checkpoint folder>` \
@@ -75,8 +75,24 @@ Documentation, results and the energy model: the README and `docs/` of \
 ```{% endraw %}"""
 
 
-def sdp_context(config) -> dict:
-    """The recipe rows of :data:`SDP_SECTION` from an SDP config."""
+def env_flags(config, env=None) -> tuple[str, str]:
+    """The env's name with its install hint, and the ``lerobot-eval`` env flags that fit the
+    checkpoint: ``env`` (the training run's ``EnvConfig``; None: Push-T), and the ``obs_type``
+    that gives the policy's input features (keypoints, or camera images)."""
+    obs_type = "environment_state_agent_pos" if config.env_state_feature is not None else "pixels_agent_pos"
+    env_type = getattr(env, "type", None) or "pusht"
+    flags = f"--env.type={env_type}"
+    if env_type == "robosuite":
+        flags += f" --env.task={env.task}"
+        name = 'robosuite, `pip install "lerobot_policy_sdp[robosuite]"` and `pip install --no-deps robosuite==1.5.2`'
+    else:
+        name = f'{"Push-T" if env_type == "pusht" else env_type}, `pip install "lerobot[{env_type}]"`'
+    return name, f"{flags} --env.obs_type={obs_type}"
+
+
+def sdp_context(config, env=None) -> dict:
+    """The recipe rows and eval flags of :data:`SDP_SECTION` from an SDP config (and the training
+    run's env, where known)."""
     if config.threshold_mode == "lcmt":
         thresholds = f"learnable, channel-wise (LCMT), initial theta {config.threshold_init}"
     else:
@@ -86,7 +102,10 @@ def sdp_context(config) -> dict:
         f"{config.threshold_stagger} / {on[bool(config.norm_over_time)]} / {on[bool(config.condition_skip)]}"
     )
     steps = config.num_inference_steps or config.num_train_timesteps
+    env_name, flags = env_flags(config, env)
     return {
+        "env_name": env_name,
+        "env_flags": flags,
         "snn_timesteps": config.snn_timesteps,
         "thresholds": thresholds,
         "surrogate": config.surrogate,
@@ -96,7 +115,7 @@ def sdp_context(config) -> dict:
         "horizon": config.horizon,
         "n_action_steps": config.n_action_steps,
         "n_obs_steps": config.n_obs_steps,
-        "sampler": f"{config.noise_scheduler_type} {steps}",
+        "sampler": f"{config.noise_scheduler_type}, {steps} denoising steps",
     }
 
 
@@ -145,7 +164,7 @@ def make_model_card(
     )
     context = _build_card_context(cfg, dataset_meta, config.input_features, config.output_features)
     context["policy_repo_id"] = getattr(config, "repo_id", None)
-    context["sdp"] = sdp_context(config)
+    context["sdp"] = sdp_context(config, getattr(cfg, "env", None))
     context["energy"] = energy_context(checkpoint_folder)
     template = (
         files("lerobot.templates").joinpath("lerobot_modelcard_template.md").read_text(encoding="utf-8")

@@ -8,6 +8,7 @@ import torch
 from huggingface_hub import ModelCard
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_sdp import SpikingDiffusionPolicy
 from lerobot_sdp.energy import measure_energy
@@ -49,6 +50,10 @@ def test_push_to_hub_writes_an_sdp_card_offline(tmp_path, monkeypatch):
     assert "Policy type 'sdp' (from config.json of ...) is not registered" in text
     assert "| SNN timesteps T_S | 2 |" in text and "fixed, 0.5" in text
     assert "`(32, 64, 128)`" in text and "--policy.path=someuser/sdp-pusht" in text
+    # the sampler is the config's, and the eval command's obs_type gives the checkpoint's inputs
+    assert "| Sampler at inference | DDIM, 3 denoising steps |" in text and "DDPM" not in text
+    assert "--env.type=pusht --env.obs_type=environment_state_agent_pos" in text
+    assert "--policy.noise_scheduler_type" not in text
     assert "| Training steps | 7 |" in text  # LeRobot's own sections are kept
     assert "@article{hou2024sdp" in text and "Energy per action chunk" not in text
     assert (OfflineHub.uploaded / "model.safetensors").is_file()
@@ -67,3 +72,30 @@ def test_the_card_gives_the_energy_report_of_the_checkpoint_folder(tmp_path):
     assert f"SDP {chunk['energy_snn_uJ']:.3g} uJ against {chunk['energy_ann_uJ']:.3g} uJ" in card.text
     assert f"({chunk['reduction_pct']:.1f}% less)" in card.text
     assert "fp32-45nm" in card.text and f"{loaded.diffusion.num_inference_steps} denoising steps" in card.text
+
+
+def test_the_cards_eval_command_fits_the_checkpoints_env_and_features():
+    """An image SDP is evaluated on pixels, a robosuite one on its task, a DDPM one with DDPM."""
+    from lerobot_sdp import RobosuiteEnv
+
+    image = {
+        "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
+    }
+    config = small_config(
+        input_features=image, crop_shape=None, noise_scheduler_type="DDPM", num_inference_steps=None
+    )
+    text = SpikingDiffusionPolicy(config).generate_model_card("local/pusht", "sdp", None, None).text
+    assert "--env.type=pusht --env.obs_type=pixels_agent_pos" in text
+    assert "| Sampler at inference | DDPM, 100 denoising steps |" in text
+    cfg = TrainPipelineConfig(
+        dataset=DatasetConfig(repo_id="local/lift"),
+        policy=small_config(),
+        env=RobosuiteEnv(task="PickPlaceCan"),
+    )
+    text = (
+        SpikingDiffusionPolicy(small_config())
+        .generate_model_card("local/lift", "sdp", None, None, cfg=cfg)
+        .text
+    )
+    assert "--env.type=robosuite --env.task=PickPlaceCan --env.obs_type=environment_state_agent_pos" in text

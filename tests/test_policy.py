@@ -45,7 +45,8 @@ def test_defaults_are_the_pusht_lowdim_recipe():
     assert (cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps) == (2, 16, 8)
     assert tuple(cfg.down_dims) == (256, 512, 1024)
     assert (cfg.kernel_size, cfg.n_groups, cfg.diffusion_step_embed_dim) == (5, 8, 256)
-    assert (cfg.noise_scheduler_type, cfg.num_train_timesteps) == ("DDPM", 100)
+    # 100 diffusion steps in training, 10 DDIM steps at inference (docs/results.md: the better sampler)
+    assert (cfg.noise_scheduler_type, cfg.num_train_timesteps, cfg.num_inference_steps) == ("DDIM", 100, 10)
     assert cfg.beta_schedule == "squaredcos_cap_v2" and cfg.clip_sample
     # SDP's own training defaults (docs/research/training_choices.md)
     assert (cfg.prediction_type, cfg.optimizer_lr, cfg.threshold_lr) == ("sample", 1e-3, None)
@@ -571,6 +572,30 @@ def test_checkpoints_load_across_compile_settings(tmp_path):
         assert torch.equal(plain.state_dict()[key], value), key
     _policy().save_pretrained(tmp_path / "plain")
     SpikingDiffusionPolicy.from_pretrained(tmp_path / "plain", config=small_config(compile_model=True))
+
+
+def test_a_checkpoint_saved_with_ddpm_100_keeps_its_sampler(tmp_path):
+    """The inference default is DDIM-10; a config.json that says DDPM with all 100 steps, as every
+    checkpoint before that default says, loads as it was saved."""
+    _policy().save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert (config["noise_scheduler_type"], config["num_inference_steps"]) == ("DDIM", 3)
+    config.update(noise_scheduler_type="DDPM", num_inference_steps=None)
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    loaded = SpikingDiffusionPolicy.from_pretrained(tmp_path)
+    assert type(loaded.diffusion.noise_scheduler).__name__ == "DDPMScheduler"
+    assert loaded.diffusion.num_inference_steps == 100
+
+
+def test_training_is_the_same_under_the_ddim_and_the_ddpm_scheduler():
+    """Both schedulers add noise with the same 100-step schedule: the DDIM default changes sampling only."""
+    losses = []
+    for scheduler in ("DDIM", "DDPM"):
+        policy = _policy(noise_scheduler_type=scheduler)
+        policy.train()
+        torch.manual_seed(7)
+        losses.append(policy.forward(pusht_batch())[0])
+    assert torch.equal(losses[0], losses[1])
 
 
 def test_ddim_sampling_is_deterministic_given_the_initial_noise():
