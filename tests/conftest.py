@@ -1,5 +1,7 @@
 import os
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -52,3 +54,50 @@ def require_shared_data():
             pytest.fail(f"CI=true but the Push-T data is missing at {PUSHT_ZARR}")
         pytest.skip(f"Push-T demonstrations not found at {PUSHT_ZARR} (../shared/data is project-only)")
     return PUSHT_ZARR
+
+
+def make_tiny_pusht_dataset(
+    root: Path,
+    n_episodes: int = 2,
+    length: int = 40,
+    images: bool = False,
+    still_state_dim: int | None = None,
+):
+    """A Push-T-shaped LeRobotDataset (keypoints in pixels, random) written with LeRobotDataset.create.
+
+    ``images``: as LeRobot's ``lerobot/pusht``, camera frames and the agent position, no keypoints.
+    ``still_state_dim``: that ``observation.state`` dimension stays within 0.002 of 100 px in every
+    frame, as a robot joint held still in every demonstration does.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_sdp.datasets.pusht import PUSHT_TASK, pusht_features
+
+    rng = np.random.default_rng(0)
+    features = pusht_features(images)
+    if images:  # what LeRobot's pixels_agent_pos env gives a policy: the image and the agent position
+        del features["observation.environment_state"]
+    dataset = LeRobotDataset.create(
+        f"local/{root.name}", fps=10, features=features, root=root, use_videos=False
+    )
+    for _ in range(n_episodes):
+        for i in range(length):
+            state = rng.uniform(0, 512, 2).astype(np.float32)
+            if still_state_dim is not None:
+                state[still_state_dim] = 100.0 + rng.uniform(0, 0.002)
+            frame = {
+                "observation.state": state,
+                "observation.environment_state": rng.uniform(0, 512, 16).astype(np.float32),
+                "action": rng.uniform(0, 512, 2).astype(np.float32),
+                "next.reward": np.array([rng.uniform()], np.float32),
+                "next.success": np.array([False]),
+                "next.done": np.array([i == length - 1]),
+                "task": PUSHT_TASK,
+            }
+            if images:
+                frame["observation.image"] = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
+                del frame["observation.environment_state"]
+            dataset.add_frame(frame)
+        dataset.save_episode()
+    dataset.finalize()
+    return root

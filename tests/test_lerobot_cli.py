@@ -11,6 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from .conftest import make_tiny_pusht_dataset
 from .hub_cache import publish_to_cache
 
 pytestmark = pytest.mark.slow  # every test here needs a LeRobot CLI run in a subprocess
@@ -34,39 +35,6 @@ def _run(tool, *args, env_extra=None, timeout=600):
         f"{tool} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     )
     return proc.stdout + proc.stderr
-
-
-def make_tiny_pusht_dataset(root: Path, n_episodes: int = 2, length: int = 40, images: bool = False):
-    """A Push-T-shaped LeRobotDataset (keypoints in pixels) written with LeRobotDataset.create."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from lerobot_sdp.datasets.pusht import PUSHT_TASK, pusht_features
-
-    rng = np.random.default_rng(0)
-    features = pusht_features(images)
-    if images:  # what LeRobot's pixels_agent_pos env gives a policy: the image and the agent position
-        del features["observation.environment_state"]
-    dataset = LeRobotDataset.create(
-        f"local/{root.name}", fps=10, features=features, root=root, use_videos=False
-    )
-    for _ in range(n_episodes):
-        for i in range(length):
-            frame = {
-                "observation.state": rng.uniform(0, 512, 2).astype(np.float32),
-                "observation.environment_state": rng.uniform(0, 512, 16).astype(np.float32),
-                "action": rng.uniform(0, 512, 2).astype(np.float32),
-                "next.reward": np.array([rng.uniform()], np.float32),
-                "next.success": np.array([False]),
-                "next.done": np.array([i == length - 1]),
-                "task": PUSHT_TASK,
-            }
-            if images:
-                frame["observation.image"] = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
-                del frame["observation.environment_state"]
-            dataset.add_frame(frame)
-        dataset.save_episode()
-    dataset.finalize()
-    return root
 
 
 def _thresholds(model_file: Path) -> torch.Tensor:
