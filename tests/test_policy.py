@@ -967,6 +967,26 @@ def test_init_from_starts_sdp_from_the_ann_weights_where_they_map(tmp_path):
     assert not torch.equal(warm["unet.mid_modules.0.conv1.weight"], plain["unet.mid_modules.0.conv1.weight"])
 
 
+def test_init_from_and_teacher_path_take_a_hub_repo_id(tmp_path, monkeypatch):
+    """The ANN as a Hub repo id, read offline from a cache laid out as a download leaves it."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_OFFLINE", True)
+    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_CACHE", str(tmp_path / "hub"))
+    _save_teacher(tmp_path / "ann")
+    publish_to_cache(tmp_path / "ann", "someuser/ann-pusht", tmp_path / "hub")
+    from_hub = _policy(init_from="someuser/ann-pusht", teacher_path="someuser/ann-pusht")
+    from_folder = _policy(init_from=str(tmp_path / "ann"))
+    for key, value in from_folder.state_dict().items():
+        assert torch.equal(from_hub.state_dict()[key], value), key
+    from_hub.train()
+    _, diagnostics = from_hub.forward(pusht_batch())
+    assert diagnostics["teacher_loss"] > 0  # the teacher came from the cache too
+    with pytest.raises(
+        FileNotFoundError, match=r"`teacher_path` 'someuser/not-cached': no LeRobot checkpoint"
+    ):
+        _policy(teacher_path="someuser/not-cached").forward(pusht_batch())
+
+
 def test_init_from_is_not_needed_to_resume_or_evaluate(tmp_path):
     _save_teacher(tmp_path / "ann")
     policy = _policy(init_from=str(tmp_path / "ann"))

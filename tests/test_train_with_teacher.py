@@ -1,0 +1,137 @@
+"""``lerobot-sdp-train-with-teacher``: the ANN, SDP from it with its teacher and budget, both evaluated."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_sdp.train_with_teacher import ann_recipe, main, route_flags
+
+from .conftest import make_tiny_pusht_dataset
+
+BIN = Path(sys.executable).parent
+CONFIG = Path(__file__).parents[1] / "configs" / "sdp_pusht_keypoints.json"
+TINY = [
+    "--budget=quick",
+    "--steps=4",
+    "--save_freq=2",
+    "--log_freq=1",
+    "--batch_size=4",
+    "--num_workers=0",
+    "--dataset.episodes=[0,1]",
+    "--policy.down_dims=[16,32,64]",
+    "--policy.diffusion_step_embed_dim=16",
+    "--policy.num_inference_steps=2",
+    "--env.episode_length=8",
+    "--eval_episodes=1",
+]
+
+
+def _recipe(data: Path, out: Path) -> str:
+    command = [
+        str(BIN / "lerobot-sdp-train-with-teacher"),
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={data}",
+        f"--output_dir={out}",
+        f"--config_path={CONFIG}",
+        *TINY,
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    proc = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout
+
+
+@pytest.mark.slow
+def test_one_command_trains_both_evaluates_both_and_resumes(tmp_path):
+    data = make_tiny_pusht_dataset(tmp_path / "tiny")
+    out = tmp_path / "recipe"
+    log = _recipe(data, out)
+    result = json.loads((out / "comparison.json").read_text())
+    ann, sdp = result["policies"]["ann"], result["policies"]["sdp"]
+    for row in (ann, sdp):
+        assert 0 <= row["coverage"] <= 1 and row["n_episodes"] == 1 and row["sampler"] == "DDIM-2"
+    assert sdp["energy_per_chunk_uJ"] < ann["energy_per_chunk_uJ"]
+    assert "lerobot-sdp-train-with-teacher" in result["provenance"]["command"]
+    assert (out / "comparison.png").read_bytes()[:4] == b"\x89PNG"
+    assert (
+        "| SDP (warm start, ANN teacher, spike budget) | (16, 32, 64) | DDIM-2 |"
+        in (out / "comparison.md").read_text()
+    )
+    # SDP was trained by lerobot-train from the ANN that lerobot-train trained first
+    ann_ckpt = out / "ann" / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((ann_ckpt / "config.json").read_text())["type"] == "diffusion"
+    sdp_config = json.loads(
+        (out / "sdp" / "checkpoints" / "000004" / "pretrained_model" / "config.json").read_text()
+    )
+    assert sdp_config["init_from"] == sdp_config["teacher_path"] == str(ann_ckpt)
+    assert (sdp_config["spike_rate_weight"], sdp_config["spike_rate_target"]) == (0.5, 0.13)
+    assert "teacher_loss:" in (out / "sdp.log").read_text()
+
+    # interrupted after SDP's step-2 checkpoint: the same command resumes there, redoes what
+    # followed, and skips the ANN
+    checkpoints = out / "sdp" / "checkpoints"
+    (checkpoints / "last").unlink()
+    (checkpoints / "last").symlink_to("000002")
+    for path in (checkpoints / "000004", out / "sdp.eval", out / "sdp.energy"):
+        subprocess.run(["rm", "-rf", str(path)], check=True)
+    log = _recipe(data, out)
+    assert "[1/5] ann: trained" in log and "(skipped)" in log
+    assert "[2/5] sdp: resuming lerobot-train from 000002" in log
+    assert "[3/5] ann: evaluated" in log and "[3/5] sdp: lerobot-eval" in log
+    assert (checkpoints / "000004" / "pretrained_model" / "model.safetensors").is_file()
+    assert json.loads((out / "comparison.json").read_text())["policies"]["ann"] == ann
+
+
+def test_the_ann_recipe_is_sdps_without_its_spiking_fields():
+    recipe = ann_recipe(json.loads(CONFIG.read_text()))
+    policy = recipe["policy"]
+    assert (
+        policy["type"] == "diffusion" and "snn_timesteps" not in policy and "threshold_stagger" not in policy
+    )
+    assert (policy["horizon"], policy["prediction_type"], policy["noise_scheduler_type"]) == (
+        16,
+        "sample",
+        "DDIM",
+    )
+    assert policy["normalization_mapping"]["ENV"] == "MIN_MAX"
+    assert recipe["dataset"] == json.loads(CONFIG.read_text())["dataset"]
+
+
+def test_flags_go_to_the_tool_they_name():
+    routes = route_flags(
+        [
+            "--steps=10",
+            "--sdp.snn_timesteps=2",
+            "--ann.optimizer_lr=1e-4",
+            "--env.episode_length=50",
+            "--eval.batch_size=5",
+        ]
+    )
+    assert routes == {
+        "train": ["--steps=10", "--env.episode_length=50"],
+        "sdp": ["--policy.snn_timesteps=2"],
+        "ann": ["--policy.optimizer_lr=1e-4"],
+        "eval": ["--env.episode_length=50", "--eval.batch_size=5"],
+    }
+
+
+def test_a_dataset_root_that_is_not_there_is_named_before_anything_runs(tmp_path, capsys):
+    """Not LeRobot's `OfflineModeIsEnabled` from deep in lerobot-train."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(
+            [
+                "--dataset.repo_id=local/x",
+                f"--dataset.root={tmp_path / 'nothing'}",
+                f"--output_dir={tmp_path / 'out'}",
+            ]
+        )
+    assert exit_info.value.code == 2
+    assert "no LeRobotDataset there (no meta/info.json)" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(SystemExit):
+        main(["--dataset.repo_id=local/x", "--steps", "10"])
+    assert "take the form --name=value" in capsys.readouterr().err
