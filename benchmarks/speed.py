@@ -7,7 +7,8 @@
 For each U-Net size (the Push-T default (256, 512, 1024) and (64, 128, 256)) it times, on the
 same machine and in the same process, with medians over repeats:
 
-* the training step at batch 64: forward + backward + Adam step;
+* the training step at batch 64: forward + backward + Adam step, every variant of a size in
+  turn, round after round (so that drift in the machine's speed falls on all alike);
 * the action chunk at batch 1: ``predict_action_chunk`` with DDPM-100 and DDIM-10;
 * memory: tensors autograd saves for backward in one training step (CPU), and peak CUDA memory;
   and the same with ``gradient_checkpointing`` for the ANN and SDP at T_S = 4 (``--memory-only``
@@ -15,10 +16,11 @@ same machine and in the same process, with medians over repeats:
 
 for the ANN, for SDP at T_S in {1, 2, 4, 8}, and for SDP at T_S = 4 without its three levers
 (policy ``sdp_no_levers``: ``threshold_stagger=0``, ``norm_over_time=False``,
-``condition_skip=False``), and reports ratios to the ANN. It also times the
-plain (unfused, per-step autograd) LIF against the fused one (training steps in alternation,
-so that drift in the machine's speed falls on both), and the cost of the spiking
-diagnostics that ``forward`` returns for ``lerobot-train``'s log. Runs on CUDA too when present.
+``condition_skip=False``), and reports ratios to the ANN. It also times, in the same rounds,
+SDP at T_S = 4 with the plain (unfused, per-step autograd) LIF and LeRobot's ANN with SDP's
+``Conv1d`` (``ann_weight_grad_gemm``: the weight-gradient GEMM alone), and the cost of the
+spiking diagnostics that ``forward`` returns for ``lerobot-train``'s log. Runs on CUDA too
+when present.
 """
 
 import argparse
@@ -35,6 +37,7 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from benchmarks.common import provenance
 from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
 from lerobot_sdp.spiking import LIFNode
+from lerobot_sdp.spiking_unet import Conv1d
 
 FEATURES = {
     "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
@@ -167,21 +170,6 @@ def set_lif_fused(policy, fused: bool):
             m.fused = fused
 
 
-def time_fused_and_plain_train_steps(policy, batch, repeats, device) -> tuple[float, float]:
-    """Median training step with the fused and with the plain LIF, taken in alternation (one
-    optimizer), so that drift in the machine's speed falls on both alike."""
-    step = train_step_fn(policy, batch)
-    times = {True: [], False: []}
-    for i in range(repeats + 1):  # the first round warms both up
-        for fused in (True, False):
-            set_lif_fused(policy, fused)
-            t = median_time(step, 1, 0, device)
-            if i:
-                times[fused].append(t)
-    set_lif_fused(policy, True)
-    return statistics.median(times[True]), statistics.median(times[False])
-
-
 def forward_without_diagnostics(policy):
     """The plain DiffusionPolicy loss with LIF rate recording off: what diagnostics cost is the difference."""
 
@@ -194,22 +182,53 @@ def forward_without_diagnostics(policy):
     return forward
 
 
+def with_weight_grad_gemm(ann):
+    """LeRobot's ANN with SDP's ``Conv1d`` in place of ``nn.Conv1d``: the same weights, and the same
+    weight-gradient GEMM at the wide, short levels, so that what that change alone buys shows."""
+    for module in ann.modules():
+        if type(module) is torch.nn.Conv1d:
+            module.__class__ = Conv1d
+    return ann
+
+
+def interleaved_train_steps(steps: dict, repeats: int, warmup: int, device) -> dict:
+    """Median training step of each closure in ``steps``, taken round-robin (one step of each,
+    ``repeats`` rounds), so that drift in the machine's speed falls on all of them alike."""
+    for _ in range(warmup):
+        for step in steps.values():
+            step()
+    times = {name: [] for name in steps}
+    for _ in range(repeats):
+        for name, step in steps.items():
+            times[name].append(median_time(step, 1, 0, device))
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
 def run(device, sizes, timesteps, repeats, ddpm_repeats, batch_size):
     rows = []
     for size in sizes:
         dims, embed = SIZES[size]
         batch = train_batch(batch_size, device)
         variants = [("ann", None)] + [("sdp", ts) for ts in timesteps] + [("sdp_no_levers", 4)]
-        for kind, ts in variants:
-            policy = make_policy(kind, dims, embed, device, ts or 4)
+        policies = {(kind, ts): make_policy(kind, dims, embed, device, ts or 4) for kind, ts in variants}
+        policies[("ann_weight_grad_gemm", None)] = with_weight_grad_gemm(
+            make_policy("ann", dims, embed, device)
+        )
+        steps = {key: train_step_fn(policy, batch) for key, policy in policies.items()}
+        if ("sdp", 4) in policies:
+            plain = make_policy("sdp", dims, embed, device, 4)
+            set_lif_fused(plain, False)
+            steps[("sdp_plain_lif", 4)] = train_step_fn(plain, batch)
+        train = interleaved_train_steps(steps, repeats, 2, device)
+        for (kind, ts), policy in policies.items():
             row = {
                 "device": device,
                 "size": size,
                 "down_dims": list(dims),
                 "policy": kind,
                 "snn_timesteps": ts,
+                "train_step_s": train[(kind, ts)],
             }
-            row["train_step_s"] = time_train_step(policy, batch, repeats, 2, device)
             if device == "cuda":
                 torch.cuda.reset_peak_memory_stats()
                 time_train_step(policy, batch, 1, 0, device)
@@ -221,14 +240,14 @@ def run(device, sizes, timesteps, repeats, ddpm_repeats, batch_size):
                 row["train_step_no_diagnostics_s"] = time_train_step(
                     policy, batch, repeats, 1, device, forward_without_diagnostics(policy)
                 )
-                fused, plain = time_fused_and_plain_train_steps(policy, batch, repeats, device)
-                row["train_step_fused_lif_s"], row["train_step_plain_lif_s"] = fused, plain
+                row["train_step_fused_lif_s"] = train[("sdp", 4)]
+                row["train_step_plain_lif_s"] = train[("sdp_plain_lif", 4)]
                 set_lif_fused(policy, False)
                 row["chunk_ddim10_plain_lif_s"] = time_chunk(policy, "DDIM", 10, repeats, 1, device)
                 set_lif_fused(policy, True)
             rows.append(row)
             print(json.dumps(row), flush=True)
-            del policy
+        del policies, steps
     ann = {(r["device"], r["size"]): r for r in rows if r["policy"] == "ann"}
     for r in rows:
         base = ann[(r["device"], r["size"])]

@@ -35,28 +35,72 @@ def unfold_time(x: Tensor, t: int) -> Tensor:
     return x.view(t, -1, *x.shape[1:])
 
 
-class Conv1d(nn.Conv1d):
-    """``nn.Conv1d`` that, without autograd and on a small input, runs as one matrix product over
-    unfolded windows.
+def unfold_windows(x: Tensor, k: int, stride: int, pad: int) -> Tensor:
+    """(N, C, L) -> (N * L_out, C * k): the input window of every output position, one row each."""
+    windows = (F.pad(x, (pad, pad)) if pad else x).unfold(2, k, stride)  # (N, C, L_out, k)
+    n, c, length, _ = windows.shape
+    return windows.permute(0, 2, 1, 3).reshape(n * length, c * k)
 
-    With T_S folded into the batch, a batch-1 action chunk reaches each conv as T_S short
-    sequences (length 4 to 16 here). There the time goes to reading the weight, and one GEMM
-    over the unfolded windows (im2col), which reads it once, is up to twice as fast on a CPU as
-    the library convolution. On larger inputs (a batch of envs, training) unfolding costs more
-    than it saves, so the GEMM runs only where the weight outweighs the input windows at least
-    twice (C_out * k >= 2 * rows) and autograd is off. Same parameters, same state dict.
+
+class WeightGradGemmConv1d(torch.autograd.Function):
+    """``F.conv1d`` whose backward computes the weight gradient as one matrix product over the
+    unfolded input windows (grad_out^T @ windows) instead of oneDNN's; the input gradient and
+    the forward stay the library's. Same values up to float rounding."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, stride: int, pad: int) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        ctx.stride, ctx.pad, ctx.has_bias = stride, pad, bias is not None
+        return F.conv1d(x, weight, bias, stride=stride, padding=pad)
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        x, weight = ctx.saved_tensors
+        out_channels, _, k = weight.shape
+        grad_x = grad_weight = grad_bias = None
+        if ctx.needs_input_grad[0]:
+            grad_x = torch.ops.aten.convolution_backward(
+                grad_out, x, weight, None, [ctx.stride], [ctx.pad], [1], False, [0], 1, [True, False, False]
+            )[0]
+        if ctx.needs_input_grad[1]:
+            rows = grad_out.transpose(1, 2).reshape(-1, out_channels)  # (N * L_out, C_out)
+            grad_weight = (rows.t() @ unfold_windows(x, k, ctx.stride, ctx.pad)).view_as(weight)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_bias = grad_out.sum((0, 2))
+        return grad_x, grad_weight, grad_bias, None, None
+
+
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` with two CPU paths of its own, where the library's measured slow (docs/speed.md).
+
+    * Without autograd, on a small input: one matrix product over unfolded windows (im2col).
+      With T_S folded into the batch, a batch-1 action chunk reaches each conv as T_S short
+      sequences (length 4 to 16 here). There the time goes to reading the weight, and one GEMM,
+      which reads it once, is up to twice as fast as the library convolution. It runs where the
+      weight outweighs the input windows at least twice (C_out * k >= 2 * rows).
+    * In training, at the U-Net's wide, short levels (output length <= 4, C_in * k >= 2560):
+      oneDNN's weight gradient there took 1.2-6x as long as the same product as one GEMM
+      (:class:`WeightGradGemmConv1d`); LeRobot's ANN U-Net has the same layers and the same cost.
+
+    Same parameters, same state dict, same values up to float rounding.
     """
 
     def forward(self, x: Tensor) -> Tensor:
-        if torch.is_grad_enabled() or self.groups != 1 or isinstance(self.padding, str):
+        if self.groups != 1 or isinstance(self.padding, str):
             return super().forward(x)
         (k,), (stride,), (pad,), (dilation,) = self.kernel_size, self.stride, self.padding, self.dilation
         n, c, length = x.shape
         length = (length + 2 * pad - k) // stride + 1
-        if dilation != 1 or self.padding_mode != "zeros" or self.out_channels * k < 2 * n * length:
+        if dilation != 1 or self.padding_mode != "zeros":
             return super().forward(x)
-        windows = (F.pad(x, (pad, pad)) if pad else x).unfold(2, k, stride)  # (N, C, L_out, k)
-        windows = windows.permute(0, 2, 1, 3).reshape(n * length, c * k)
+        if torch.is_grad_enabled():
+            wide_and_short = length <= 4 and c * k >= 2560
+            if wide_and_short and x.device.type == "cpu" and not torch.is_autocast_enabled("cpu"):
+                return WeightGradGemmConv1d.apply(x, self.weight, self.bias, stride, pad)
+            return super().forward(x)
+        if self.out_channels * k < 2 * n * length:
+            return super().forward(x)
+        windows = unfold_windows(x, k, stride, pad)
         weight = self.weight.view(self.out_channels, c * k)
         out = windows @ weight.t() if self.bias is None else torch.addmm(self.bias, windows, weight.t())
         return out.view(n, length, -1).transpose(1, 2)

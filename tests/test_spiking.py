@@ -158,19 +158,24 @@ def test_dl_dm_matches_eq11(surrogate):
         assert lif.m.grad.abs().sum() > 0  # the test data exercises the window
 
 
+@pytest.mark.parametrize("stagger", [0.0, 0.5], ids=["one threshold", "staggered"])
 @pytest.mark.parametrize("soft_reset", [False, True], ids=["hard", "soft"])
 @pytest.mark.parametrize("surrogate", [make_surrogate(name) for name in SURROGATES], ids=list(SURROGATES))
 @pytest.mark.parametrize("tau", [0.25, 0.9, 1.0])
-def test_fused_gradients_identical_to_reference(tau, surrogate, soft_reset):
+def test_fused_gradients_identical_to_reference(tau, surrogate, soft_reset, stagger):
+    """The fused node subtracts the stagger offsets inside its loop; the reference, from its input."""
     torch.manual_seed(1)
     T, N, C, L = 4, 2, 6, 8
     x = torch.randn(T, N, C, L, dtype=torch.float64) * 0.6 + 0.3
     m = torch.randn(C, dtype=torch.float64)
     g = torch.randn(T, N, C, L, dtype=torch.float64)
+    d = stagger_offsets(T, stagger).double()
     grads = []
     for fn in (
-        lambda x, th: FusedLIFFunction.apply(x, th, tau, surrogate, soft_reset),
-        lambda x, th: lif_multistep_reference(x, th, tau, surrogate, soft_reset),
+        lambda x, th: FusedLIFFunction.apply(
+            x, th, tau, surrogate, soft_reset, d.tolist() if stagger else None
+        ),
+        lambda x, th: lif_multistep_reference(x - d.view(-1, 1, 1, 1), th, tau, surrogate, soft_reset),
     ):
         xi = x.clone().requires_grad_()
         mi = m.clone().requires_grad_()

@@ -73,6 +73,39 @@ def test_conv1d_without_autograd_matches_the_library_convolution(kwargs, length,
     assert library_calls == [4, 4, 64, 64, 64, 64]  # with grad at batch 4; every call at batch 64
 
 
+@pytest.mark.parametrize(
+    "in_channels, kernel_size, stride, length", [(512, 5, 1, 4), (1024, 3, 2, 8), (2560, 1, 1, 4)]
+)
+def test_the_weight_gradient_gemm_of_wide_short_convs_matches_the_library(
+    in_channels, kernel_size, stride, length
+):
+    """Output length <= 4 and C_in * k >= 2560 train through WeightGradGemmConv1d: the same output
+    and the same gradients of input, weight and bias as nn.Conv1d."""
+    torch.manual_seed(0)
+    conv = Conv1d(in_channels, 8, kernel_size, stride=stride, padding=kernel_size // 2)
+    reference = nn.Conv1d(in_channels, 8, kernel_size, stride=stride, padding=kernel_size // 2)
+    reference.load_state_dict(conv.state_dict())
+    x = (torch.rand(6, in_channels, length) > 0.7).float()
+    grad = torch.randn(6, 8, (length + 2 * (kernel_size // 2) - kernel_size) // stride + 1)
+    ours, theirs = x.clone().requires_grad_(), x.clone().requires_grad_()
+    out = conv(ours)
+    assert out.grad_fn.name() == "WeightGradGemmConv1dBackward"
+    out.backward(grad)
+    expected = reference(theirs)
+    expected.backward(grad)
+    torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-5)
+    for a, b in (
+        (ours.grad, theirs.grad),
+        (conv.weight.grad, reference.weight.grad),
+        (conv.bias.grad, reference.bias.grad),
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    assert (
+        Conv1d(256, 8, 5, padding=2)(x[:, :256].requires_grad_()).grad_fn.name()
+        != "WeightGradGemmConv1dBackward"
+    )
+
+
 def test_output_shape_matches_ann_unet():
     unet, config = _unet()
     ann = DiffusionConditionalUnet1d(config, GLOBAL_COND)

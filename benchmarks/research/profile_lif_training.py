@@ -7,7 +7,7 @@
    step (T_S = 4): the fused autograd function against the plain per-step loop, median of
    ``--repeats`` calls, each measured in three alternating rounds (the best round kept).
 2. The whole training step (forward, backward, Adam) with each, in alternation
-   (``benchmarks.speed.time_fused_and_plain_train_steps``).
+   (``benchmarks.speed.interleaved_train_steps``).
 """
 
 import argparse
@@ -19,7 +19,14 @@ from pathlib import Path
 import torch
 
 from benchmarks.common import provenance
-from benchmarks.speed import SIZES, make_policy, time_fused_and_plain_train_steps, train_batch
+from benchmarks.speed import (
+    SIZES,
+    interleaved_train_steps,
+    make_policy,
+    set_lif_fused,
+    train_batch,
+    train_step_fn,
+)
 from lerobot_sdp.spiking import LIFNode
 from lerobot_sdp.spiking.lif import FusedLIFFunction, lif_multistep_reference
 
@@ -68,7 +75,11 @@ def main():
         )
     fused_total, plain_total = (sum(r[k] for r in layers) for k in ("fused_s", "plain_s"))
     print(f"all LIF layers: fused {fused_total:.3f} s, plain {plain_total:.3f} s")
-    step_fused, step_plain = time_fused_and_plain_train_steps(policy, batch, args.repeats, "cpu")
+    plain = make_policy("sdp", dims, embed, "cpu", 4)
+    set_lif_fused(plain, False)
+    steps = {True: train_step_fn(policy, batch), False: train_step_fn(plain, batch)}
+    medians = interleaved_train_steps(steps, args.repeats, 1, "cpu")
+    step_fused, step_plain = medians[True], medians[False]
     print(f"training step, in alternation: fused {step_fused:.3f} s, plain {step_plain:.3f} s")
     if args.output:
         record = {

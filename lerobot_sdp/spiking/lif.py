@@ -26,8 +26,9 @@ Three implementations of the same maths live here:
   charge/fire/reset, with :class:`SurrogateSpike` for H. It is the
   specification and is what the tests compare against.
 * :class:`FusedLIFFunction`: one autograd node for the whole T_S loop. Forward runs the
-  loop without building a graph; backward runs backpropagation through time by hand.
-  Same gradients (checked by the tests), a fraction of the Python and autograd work.
+  loop without building a graph; backward computes the surrogate derivative for all T_S
+  steps in one pass and then runs backpropagation through time by hand. Same gradients
+  (checked by the tests), a fraction of the Python and autograd work.
 * :func:`lif_inference_loop`: the forward alone, for calls without autograd, with the
   threshold and the stagger offsets built once per threshold value (:meth:`LIFNode.forward`).
 """
@@ -75,18 +76,31 @@ def lif_multistep_reference(
     return torch.stack(spikes)
 
 
-def lif_forward_loop(x_seq: Tensor, theta: Tensor, tau: float, u_seq: Tensor, soft_reset: bool) -> Tensor:
-    """The T_S loop of charge, fire, reset with three in-place kernels per timestep, no graph.
+def lif_forward_loop(
+    x_seq: Tensor,
+    theta: Tensor,
+    tau: float,
+    u_seq: Tensor,
+    soft_reset: bool,
+    offsets: list[float] | None = None,
+) -> Tensor:
+    """The T_S loop of charge, fire, reset with three or four in-place kernels per timestep, no graph.
 
-    ``theta`` broadcasts over one timestep (N, C, L); the membrane potentials are written into
-    ``u_seq`` for the backward pass.
+    ``theta`` broadcasts over one timestep (N, C, L); ``offsets`` are the stagger offsets d_t
+    subtracted from the current at each step (:func:`stagger_offsets`), here, where u[t] is
+    written, rather than as a pass of their own over the input. The membrane potentials are
+    written into ``u_seq`` for the backward pass.
     """
     s_seq = torch.empty_like(x_seq)
     v = None
     for t in range(x_seq.shape[0]):
-        u = (
-            u_seq[t].copy_(x_seq[t]) if v is None else torch.add(x_seq[t], v, alpha=tau, out=u_seq[t])
-        )  # charge
+        d = offsets[t] if offsets else 0.0
+        if v is None:  # charge
+            u = torch.sub(x_seq[t], d, out=u_seq[t]) if d else u_seq[t].copy_(x_seq[t])
+        else:
+            u = torch.add(x_seq[t], v, alpha=tau, out=u_seq[t])
+            if d:
+                u.sub_(d)
         s = torch.ge(u, theta, out=s_seq[t])  # fire
         if t + 1 < x_seq.shape[0]:  # reset: u - s * theta, or u * (1 - s)
             v = torch.addcmul(u, s, theta, value=-1.0) if soft_reset else torch.addcmul(u, u, s, value=-1.0)
@@ -131,14 +145,24 @@ class FusedLIFFunction(torch.autograd.Function):
 
     With the soft reset v[t] = u[t] - s[t] theta_c, dL/ds[t] = grad_out[t] - theta_c dL/dv[t],
     dL/du[t] = dL/ds[t] S'[t] + dL/dv[t], and dL/dtheta_c gains -sum s[t] dL/dv[t].
+
+    ``offsets`` (T_S floats, or None) are the stagger offsets d_t, subtracted from the current
+    x[t] inside the loop; being constants, they leave every formula above as it is.
     """
 
     @staticmethod
     def forward(
-        ctx, x_seq: Tensor, theta: Tensor, tau: float, surrogate: Surrogate, soft_reset: bool = False
+        ctx,
+        x_seq: Tensor,
+        theta: Tensor,
+        tau: float,
+        surrogate: Surrogate,
+        soft_reset: bool = False,
+        offsets: list[float] | None = None,
     ) -> Tensor:
         u_seq = torch.empty_like(x_seq)
-        s_seq = lif_forward_loop(x_seq, _channel_view(theta, x_seq.ndim)[0], tau, u_seq, soft_reset)
+        theta_view = _channel_view(theta, x_seq.ndim)[0]
+        s_seq = lif_forward_loop(x_seq, theta_view, tau, u_seq, soft_reset, offsets)
         ctx.save_for_backward(u_seq, s_seq, theta)
         ctx.tau, ctx.surrogate, ctx.soft_reset = tau, surrogate, soft_reset
         return s_seq
@@ -146,30 +170,32 @@ class FusedLIFFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         u_seq, s_seq, theta = ctx.saved_tensors
-        tau, soft = ctx.tau, ctx.soft_reset
+        tau, soft, steps = ctx.tau, ctx.soft_reset, u_seq.shape[0]
         theta = _channel_view(theta, u_seq.ndim)[0]
-        reduce_dims = [d for d in range(u_seq.ndim - 1) if d != 1]  # all but C of one step (N, C, L)
+        # S'[t] for every timestep in one pass; it is then overwritten, step by step, with
+        # dL/ds[t] * S'[t], whose sum over everything but C is -dL/dtheta
+        surrogate = ctx.surrogate.derivative(u_seq - theta)
         grad_x = torch.empty_like(u_seq)
-        grad_theta = u_seq.new_zeros(u_seq.shape[2]) if ctx.needs_input_grad[1] else None
-        # one timestep at a time, so that each step's slices stay in cache: whole-sequence passes
-        # over (T_S, N, C, L) tensors are memory-bound at the default width
-        for t in range(u_seq.shape[0] - 1, -1, -1):
-            surrogate = ctx.surrogate.derivative(u_seq[t] - theta)
-            if t == u_seq.shape[0] - 1:
-                grad_s = grad_out[t]
-            else:  # grad_x[t + 1] is dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
-                reset_factor = theta if soft else u_seq[t]  # -dv[t]/ds[t]
-                grad_s = torch.addcmul(grad_out[t], reset_factor, grad_x[t + 1], value=-tau)
-            torch.mul(grad_s, surrogate, out=grad_x[t])  # dL/ds[t] * S'[t]
-            if grad_theta is not None:
-                grad_theta -= grad_x[t].sum(dim=reduce_dims)
-                if soft and t < u_seq.shape[0] - 1:  # dv[t]/dtheta = -s[t]
-                    grad_theta -= tau * (s_seq[t] * grad_x[t + 1]).sum(dim=reduce_dims)
-            if t < u_seq.shape[0] - 1:  # + dv[t]/du[t] * tau * dL/du[t+1]: 1 (soft) or 1 - s[t] (hard)
-                grad_x[t].add_(grad_x[t + 1], alpha=tau)
-                if not soft:
-                    grad_x[t].addcmul_(s_seq[t], grad_x[t + 1], value=-tau)
-        return grad_x, grad_theta, None, None, None
+        for t in range(steps - 1, -1, -1):
+            if t == steps - 1:
+                torch.mul(grad_out[t], surrogate[t], out=surrogate[t])
+                grad_x[t].copy_(surrogate[t])
+                continue
+            later = grad_x[t + 1]  # dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
+            reset_factor = theta if soft else u_seq[t]  # -dv[t]/ds[t]
+            grad_s = torch.addcmul(grad_out[t], reset_factor, later, value=-tau)
+            torch.mul(grad_s, surrogate[t], out=surrogate[t])
+            # + dv[t]/du[t] * tau * dL/du[t+1]: 1 (soft) or 1 - s[t] (hard)
+            torch.add(surrogate[t], later, alpha=tau, out=grad_x[t])
+            if not soft:
+                grad_x[t].addcmul_(s_seq[t], later, value=-tau)
+        grad_theta = None
+        if ctx.needs_input_grad[1]:
+            reduce_dims = [d for d in range(u_seq.ndim) if d != 2]  # all but C
+            grad_theta = -surrogate.sum(dim=reduce_dims)
+            if soft:  # dv[t]/dtheta = -s[t]
+                grad_theta -= tau * (s_seq[:-1] * grad_x[1:]).sum(dim=reduce_dims)
+        return grad_x, grad_theta, None, None, None, None
 
 
 def stagger_offsets(timesteps: int, stagger: float, device=None) -> Tensor:
@@ -267,15 +293,20 @@ class LIFNode(nn.Module):
             if offsets is not None:  # a new tensor, which the loop may then overwrite
                 x_seq = x_seq - offsets
             spikes = lif_inference_loop(x_seq, theta, self.tau, self.reset == "soft", offsets is not None)
+        elif self.fused:
+            offsets = None
+            if self.threshold_stagger:
+                offsets = stagger_offsets(x_seq.shape[0], self.threshold_stagger).tolist()
+            spikes = FusedLIFFunction.apply(
+                x_seq, self.threshold.float(), self.tau, self.surrogate, self.reset == "soft", offsets
+            )
         else:
-            theta = self.threshold.float()
             if self.threshold_stagger:
                 offsets = stagger_offsets(x_seq.shape[0], self.threshold_stagger, x_seq.device)
                 x_seq = x_seq - offsets.view(-1, *([1] * (x_seq.ndim - 1)))
-            if self.fused:
-                spikes = FusedLIFFunction.apply(x_seq, theta, self.tau, self.surrogate, self.reset == "soft")
-            else:
-                spikes = lif_multistep_reference(x_seq, theta, self.tau, self.surrogate, self.reset == "soft")
+            spikes = lif_multistep_reference(
+                x_seq, self.threshold.float(), self.tau, self.surrogate, self.reset == "soft"
+            )
         if self.training:  # for the training log and the spike budget; inference skips it
             self.firing_rate = spikes.mean()  # differentiable through the surrogate
         return spikes.to(out_dtype)
