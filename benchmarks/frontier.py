@@ -282,8 +282,9 @@ def label(name: str) -> str:
     return name.replace(" spike_rate_target=", " above rate ")
 
 
-def plot(rows: list[dict], path: Path, title: str) -> None:
-    """Each metric (rows of panels) against energy per chunk at each pricing (columns).
+def plot(rows: list[dict], path: Path, title: str, metrics=None, pricing=PRICING) -> None:
+    """Each metric (rows of panels; ``metrics``: a subset of :data:`METRICS`) against energy per
+    chunk at each pricing (columns; ``pricing``: a subset of :data:`PRICING`).
 
     Each family's Pareto frontier is drawn as a line and its points are labelled; the points
     off it are drawn faint and left unlabelled, so that the labels stay legible.
@@ -294,16 +295,16 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    metrics = {m: METRICS[m] for m in METRICS if any(m in r for r in rows)}
+    metrics = {m: METRICS[m] for m in (metrics or METRICS) if any(m in r for r in rows)}
     fig, axes = plt.subplots(
         len(metrics),
-        len(PRICING),
-        figsize=(6 * len(PRICING), 4.2 * len(metrics)),
+        len(pricing),
+        figsize=(6 * len(pricing), 4.2 * len(metrics)),
         sharey="row",
         squeeze=False,
     )
     for (metric, (metric_name, higher)), axes_row in zip(metrics.items(), axes, strict=True):
-        for ax, preset in zip(axes_row, PRICING, strict=True):
+        for ax, preset in zip(axes_row, pricing, strict=True):
             for fam, color in COLORS.items():
                 members = [r for r in rows if r["family"] == fam and metric in r]
                 if not members:
@@ -373,6 +374,8 @@ def main(argv: list[str] | None = None) -> None:
         parser = argparse.ArgumentParser(prog="python -m benchmarks.frontier plot")
         parser.add_argument("results", nargs="+", type=Path, help="JSON files written by this script")
         parser.add_argument("--output", type=Path, required=True, help="the figure; its .json beside it")
+        parser.add_argument("--metrics", nargs="+", choices=list(METRICS), help="rows of panels (default: all)")
+        parser.add_argument("--pricing", nargs="+", choices=list(PRICING), default=list(PRICING))
         args = parser.parse_args(argv[1:])
         rows = summarize(args.results)
         first = json.loads(args.results[0].read_text())["setup"]
@@ -383,7 +386,7 @@ def main(argv: list[str] | None = None) -> None:
             f"seeds {', '.join(map(str, seeds))}; points: mean, bars: range over seeds; "
             "lines: each family's Pareto frontier"
         )
-        plot(rows, args.output, title)
+        plot(rows, args.output, title, args.metrics, args.pricing)
         summary = {"sources": [str(p) for p in args.results], "rows": rows}
         args.output.with_suffix(".json").write_text(json.dumps(summary, indent=2))
         print(f"wrote {args.output} and {args.output.with_suffix('.json')}")
