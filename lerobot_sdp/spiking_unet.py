@@ -78,9 +78,10 @@ class Conv1d(nn.Conv1d):
       sequences (length 4 to 16 here). There the time goes to reading the weight, and one GEMM,
       which reads it once, is up to twice as fast as the library convolution. It runs where the
       weight outweighs the input windows at least twice (C_out * k >= 2 * rows).
-    * In training, at the U-Net's wide, short levels (output length <= 4, C_in * k >= 2560):
-      oneDNN's weight gradient there took 1.2-6x as long as the same product as one GEMM
-      (:class:`WeightGradGemmConv1d`); LeRobot's ANN U-Net has the same layers and the same cost.
+    * In training, for a weight of 2^21 elements or more (the 1024-channel levels of the
+      default U-Net): oneDNN's weight gradient there took 1.4-5x as long as the same product
+      as one GEMM (:class:`WeightGradGemmConv1d`), and as long or less below that size;
+      LeRobot's ANN U-Net has the same layers and the same cost.
 
     Same parameters, same state dict, same values up to float rounding.
     """
@@ -94,8 +95,8 @@ class Conv1d(nn.Conv1d):
         if dilation != 1 or self.padding_mode != "zeros":
             return super().forward(x)
         if torch.is_grad_enabled():
-            wide_and_short = length <= 4 and c * k >= 2560
-            if wide_and_short and x.device.type == "cpu" and not torch.is_autocast_enabled("cpu"):
+            large = self.weight.numel() >= 2**21
+            if large and x.device.type == "cpu" and not torch.is_autocast_enabled("cpu"):
                 return WeightGradGemmConv1d.apply(x, self.weight, self.bias, stride, pad)
             return super().forward(x)
         if self.out_channels * k < 2 * n * length:

@@ -15,8 +15,8 @@ Five stages, each a LeRobot tool or this package's, each skipped when its result
 
 Interrupted, the same command resumes: a training run from its last checkpoint, an evaluation or
 energy report from the start. ``--budget`` picks the training budget (``cpu``: the results' 3000
-steps at U-Net (64, 128, 256); ``quick``: 300 steps; ``paper``: the recipe's own, 200k steps at
-(256, 512, 1024)). Other flags go to the tools: ``--env.*`` to training and evaluation,
+steps at U-Net (64, 128, 256), batch 64, one data-loader worker and one torch thread; ``quick``:
+the same for 300 steps; ``paper``: the recipe's own, 200k steps at (256, 512, 1024), batch 256). Other flags go to the tools: ``--env.*`` to training and evaluation,
 ``--eval.*`` to ``lerobot-eval``, ``--sdp.<field>`` / ``--ann.<field>`` to one policy's
 ``--policy.<field>``, and anything else to both ``lerobot-train`` runs (e.g. ``--steps=1000``).
 """
@@ -36,10 +36,26 @@ from pathlib import Path
 # spike budget that costs nothing measurable at 3000 steps.
 SDP_RECIPE = {"teacher_weight": 1.0, "spike_rate_weight": 0.5, "spike_rate_target": 0.13}
 
+# cpu and quick run one data-loader worker beside one torch thread: on 2 cores, two threads and
+# the worker run slower (the results' training scripts do the same)
 BUDGETS = {
-    "quick": {"steps": 300, "episodes": 20, "down_dims": "[64,128,256]", "embed": 128, "batch": 64},
-    "cpu": {"steps": 3000, "episodes": 50, "down_dims": "[64,128,256]", "embed": 128, "batch": 64},
-    "paper": {"steps": None, "episodes": 50, "down_dims": None, "embed": None, "batch": None},
+    "quick": {
+        "steps": 300,
+        "episodes": 20,
+        "down_dims": "[64,128,256]",
+        "embed": 128,
+        "batch": 64,
+        "cpu": True,
+    },
+    "cpu": {
+        "steps": 3000,
+        "episodes": 50,
+        "down_dims": "[64,128,256]",
+        "embed": 128,
+        "batch": 64,
+        "cpu": True,
+    },
+    "paper": {"steps": None, "episodes": 50, "down_dims": None, "embed": None, "batch": None, "cpu": False},
 }
 DEFAULT_CONFIG = "configs/sdp_pusht_keypoints.json"
 POLICIES = ("ann", "sdp")
@@ -86,9 +102,12 @@ def route_flags(extra: list[str]) -> dict[str, list[str]]:
     return routes
 
 
-def run_tool(command: list[str], log: Path) -> None:
-    """Run a tool with its output shown live (progress bars included) and kept in ``log``."""
+def run_tool(command: list[str], log: Path, one_thread: bool = False) -> None:
+    """Run a tool with its output shown live (progress bars included) and kept in ``log``;
+    ``one_thread``: one torch thread, unless ``OMP_NUM_THREADS`` says otherwise."""
     env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
+    if one_thread:
+        env.setdefault("OMP_NUM_THREADS", "1")
     with open(log, "ab") as keep:
         keep.write(("\n$ " + " ".join(command) + "\n").encode())
         proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
@@ -145,7 +164,13 @@ class Recipe:
             ]
         if b["batch"] is not None:
             flags.append(f"--batch_size={b['batch']}")
+        if b["cpu"]:
+            flags.append("--num_workers=1")
         return flags
+
+    def run(self, command: list[str], log: str, name: str) -> None:
+        one_thread = BUDGETS[self.args.budget]["cpu"]
+        self._timed(name, lambda: run_tool(command, self.out / log, one_thread))
 
     def train(self, policy: str, config: Path, extra: list[str], step: str) -> None:
         run = self.out / policy
@@ -176,7 +201,7 @@ class Recipe:
                 *extra,
                 f"--output_dir={run}",
             ]
-        self._timed(f"train_{policy}", lambda: run_tool(command, self.out / f"{policy}.log"))
+        self.run(command, f"{policy}.log", f"train_{policy}")
 
     def evaluate(self, policy: str, step: str) -> None:
         out = self.out / f"{policy}.eval"
@@ -199,7 +224,7 @@ class Recipe:
             *self.routes["eval"],
             f"--output_dir={out}",
         ]
-        self._timed(f"eval_{policy}", lambda: run_tool(command, self.out / f"{policy}.eval.log"))
+        self.run(command, f"{policy}.eval.log", f"eval_{policy}")
 
     def env_flags(self) -> list[str]:
         """The training recipe's env, unless the pass-through flags name one."""
@@ -222,7 +247,7 @@ class Recipe:
             "--n-batches=2",
             f"--output-dir={out}",
         ]
-        self._timed("energy", lambda: run_tool(command, self.out / "energy.log"))
+        self.run(command, "energy.log", "energy")
 
 
 def provenance() -> dict:

@@ -74,19 +74,21 @@ def test_conv1d_without_autograd_matches_the_library_convolution(kwargs, length,
 
 
 @pytest.mark.parametrize(
-    "in_channels, kernel_size, stride, length", [(512, 5, 1, 4), (1024, 3, 2, 8), (2560, 1, 1, 4)]
+    "in_channels, kernel_size, stride, length", [(1024, 5, 1, 4), (2048, 3, 2, 8), (8192, 1, 1, 4)]
 )
-def test_the_weight_gradient_gemm_of_wide_short_convs_matches_the_library(
+def test_the_weight_gradient_gemm_of_large_convs_matches_the_library(
     in_channels, kernel_size, stride, length
 ):
-    """Output length <= 4 and C_in * k >= 2560 train through WeightGradGemmConv1d: the same output
-    and the same gradients of input, weight and bias as nn.Conv1d."""
+    """A weight of 2^21 elements or more trains through WeightGradGemmConv1d: the same output and
+    the same gradients of input, weight and bias as nn.Conv1d; one channel fewer, the library."""
     torch.manual_seed(0)
-    conv = Conv1d(in_channels, 8, kernel_size, stride=stride, padding=kernel_size // 2)
-    reference = nn.Conv1d(in_channels, 8, kernel_size, stride=stride, padding=kernel_size // 2)
+    out_channels = -(-(2**21) // (in_channels * kernel_size))  # the fewest that take the GEMM
+    pad = kernel_size // 2
+    conv = Conv1d(in_channels, out_channels, kernel_size, stride=stride, padding=pad)
+    reference = nn.Conv1d(in_channels, out_channels, kernel_size, stride=stride, padding=pad)
     reference.load_state_dict(conv.state_dict())
     x = (torch.rand(6, in_channels, length) > 0.7).float()
-    grad = torch.randn(6, 8, (length + 2 * (kernel_size // 2) - kernel_size) // stride + 1)
+    grad = torch.randn(6, out_channels, (length + 2 * pad - kernel_size) // stride + 1)
     ours, theirs = x.clone().requires_grad_(), x.clone().requires_grad_()
     out = conv(ours)
     assert out.grad_fn.name() == "WeightGradGemmConv1dBackward"
@@ -100,10 +102,8 @@ def test_the_weight_gradient_gemm_of_wide_short_convs_matches_the_library(
         (conv.bias.grad, reference.bias.grad),
     ):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
-    assert (
-        Conv1d(256, 8, 5, padding=2)(x[:, :256].requires_grad_()).grad_fn.name()
-        != "WeightGradGemmConv1dBackward"
-    )
+    smaller = Conv1d(in_channels, out_channels - 1, kernel_size, stride=stride, padding=pad)
+    assert smaller(x.requires_grad_()).grad_fn.name() != "WeightGradGemmConv1dBackward"
 
 
 def test_output_shape_matches_ann_unet():
