@@ -30,6 +30,7 @@ import json
 import re
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import torch
@@ -335,7 +336,7 @@ def plot(rows: list[dict], path: Path, title: str, metrics=None, pricing=PRICING
             ax.grid(alpha=0.3, which="both")
         axes_row[0].set_ylabel(f"{metric_name} ({'higher' if higher else 'lower'} is better)", fontsize=8)
     axes[0][0].legend(fontsize=7)
-    fig.suptitle(title, fontsize=9)
+    fig.suptitle(textwrap.fill(title, 80 * len(pricing)), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 

@@ -149,8 +149,8 @@ OUT_OF_RANGE = 10.0
 @dataclass
 @ProcessorStepRegistry.register(name="sdp_out_of_range_warning")
 class OutOfRangeWarningStep(ObservationProcessorStep):
-    """After the normalizer: a warning, once per feature, for a normalized observation more than
-    :data:`OUT_OF_RANGE` from the training data's range. Never an error: the value is valid and the
+    """After the normalizer: a warning, once per feature, for a normalized observation beyond
+    +/- :data:`OUT_OF_RANGE`, far outside the training data's range. Never an error: the value is valid and the
     policy acts on it, but it extrapolates there. A robot joint held still in every demonstration
     and then moved is the usual cause. ``features`` maps each non-image observation key to its
     normalization mode."""
@@ -170,9 +170,11 @@ class OutOfRangeWarningStep(ObservationProcessorStep):
                 continue
             index = far.nonzero()[0].tolist()
             self._warned.add(key)
+            mode = self.features[key]
+            usual = "[-1, 1]" if mode == NormalizationMode.MIN_MAX.value else "a few standard deviations"
             logging.getLogger(__name__).warning(
-                f"`{key}` is {value[tuple(index)].item():.4g} at index {index} after {self.features[key]} "
-                f"normalization, more than {OUT_OF_RANGE:g} from the training data's range: the policy "
+                f"`{key}` is {value[tuple(index)].item():.4g} at index {index} after {mode} normalization, "
+                f"beyond +/-{OUT_OF_RANGE:g}, where the training data lie within {usual}: the policy "
                 "extrapolates there. A dimension that barely moved in the demonstrations magnifies any "
                 "change at run time. (Warned once per feature.)"
             )

@@ -115,6 +115,7 @@ def run_tool(command: list[str], log: Path, one_thread: bool = False) -> None:
             sys.stdout.buffer.write(chunk)
             sys.stdout.flush()
             keep.write(chunk)
+            keep.flush()
         if proc.wait():
             raise RuntimeError(f"{command[0]} failed (exit {proc.returncode}); its output is in {log}")
 
@@ -136,7 +137,7 @@ def finished_checkpoint(run: Path) -> Path | None:
 
 
 class Recipe:
-    """The five stages over one output folder; ``stage_*`` methods skip what is done."""
+    """The stages over one output folder: ``train``, ``evaluate`` and ``energy`` each skip what is done."""
 
     def __init__(self, args, routes: dict[str, list[str]]):
         self.args, self.routes, self.out = args, routes, Path(args.output_dir)
