@@ -70,14 +70,23 @@ def find_default_config() -> Path | None:
 
 
 def ann_recipe(sdp_recipe: dict) -> dict:
-    """The train config of the matched ANN: SDP's, with ``policy.type`` ``diffusion`` and the
-    fields LeRobot's ``DiffusionConfig`` does not have left out."""
+    """The train config of the matched ANN: SDP's, with ``policy.type`` ``diffusion``, the fields
+    LeRobot's ``DiffusionConfig`` does not have left out, and SDP's value written out for every
+    shared field the recipe leaves to the default where the two classes' defaults differ (the
+    learning rate, the normalization of ``ENV``, the ImageNet backbone, the sampler)."""
+    from draccus import encode
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
-    shared = {f.name for f in fields(DiffusionConfig)} | {"type"}
+    from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
+
+    shared = {f.name for f in fields(DiffusionConfig) if f.init}
     recipe = json.loads(json.dumps(sdp_recipe))
-    recipe["policy"] = {k: v for k, v in recipe["policy"].items() if k in shared}
-    recipe["policy"]["type"] = "diffusion"
+    policy = {k: v for k, v in recipe["policy"].items() if k in shared}
+    sdp_defaults, ann_defaults = SpikingDiffusionConfig(), DiffusionConfig()
+    for name in sorted(shared - set(policy)):
+        if getattr(sdp_defaults, name) != getattr(ann_defaults, name):
+            policy[name] = encode(getattr(sdp_defaults, name))
+    recipe["policy"] = {"type": "diffusion", **policy}
     recipe["job_name"] = f"{recipe.get('job_name', 'sdp')}_ann"
     return recipe
 

@@ -1,5 +1,6 @@
 """``lerobot-sdp-train-with-teacher``: the ANN, SDP from it with its teacher and budget, both evaluated."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -86,19 +87,23 @@ def test_one_command_trains_both_evaluates_both_and_resumes(tmp_path):
     assert json.loads((out / "comparison.json").read_text())["policies"]["ann"] == ann
 
 
-def test_the_ann_recipe_is_sdps_without_its_spiking_fields():
-    recipe = ann_recipe(json.loads(CONFIG.read_text()))
-    policy = recipe["policy"]
-    assert (
-        policy["type"] == "diffusion" and "snn_timesteps" not in policy and "threshold_stagger" not in policy
-    )
-    assert (policy["horizon"], policy["prediction_type"], policy["noise_scheduler_type"]) == (
-        16,
-        "sample",
-        "DDIM",
-    )
-    assert policy["normalization_mapping"]["ENV"] == "MIN_MAX"
-    assert recipe["dataset"] == json.loads(CONFIG.read_text())["dataset"]
+def test_the_ann_recipe_decodes_to_sdps_values_in_every_field_they_share():
+    """Not only the fields the recipe file names: where it leaves one to the default and the two
+    classes' defaults differ (lr 1e-3 against LeRobot's 1e-4, the ImageNet backbone), the ANN
+    gets SDP's value."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    sdp_recipe = json.loads(CONFIG.read_text())
+    recipe = ann_recipe(sdp_recipe)
+    ann = draccus.decode(PreTrainedConfig, recipe["policy"])
+    sdp = draccus.decode(PreTrainedConfig, sdp_recipe["policy"])
+    assert type(ann) is DiffusionConfig and sdp.type == "sdp"
+    for f in dataclasses.fields(DiffusionConfig):
+        assert getattr(ann, f.name) == getattr(sdp, f.name), f.name
+    assert ann.optimizer_lr == 1e-3 and ann.pretrained_backbone_weights is None
+    assert "snn_timesteps" not in recipe["policy"] and recipe["dataset"] == sdp_recipe["dataset"]
 
 
 def test_flags_go_to_the_tool_they_name():
