@@ -26,9 +26,8 @@ Three implementations of the same maths live here:
   charge/fire/reset, with :class:`SurrogateSpike` for H. It is the
   specification and is what the tests compare against.
 * :class:`FusedLIFFunction`: one autograd node for the whole T_S loop. Forward runs the
-  loop without building a graph; backward computes the surrogate derivative for all T_S
-  steps in one pass and then runs backpropagation through time by hand. Same gradients
-  (checked by the tests), a fraction of the Python and autograd work.
+  loop without building a graph; backward runs backpropagation through time by hand.
+  Same gradients (checked by the tests), a fraction of the Python and autograd work.
 * :func:`lif_inference_loop`: the forward alone, for calls without autograd, with the
   threshold and the stagger offsets built once per threshold value (:meth:`LIFNode.forward`).
 """
@@ -172,29 +171,28 @@ class FusedLIFFunction(torch.autograd.Function):
         u_seq, s_seq, theta = ctx.saved_tensors
         tau, soft, steps = ctx.tau, ctx.soft_reset, u_seq.shape[0]
         theta = _channel_view(theta, u_seq.ndim)[0]
-        # S'[t] for every timestep in one pass; it is then overwritten, step by step, with
-        # dL/ds[t] * S'[t], whose sum over everything but C is -dL/dtheta
-        surrogate = ctx.surrogate.derivative(u_seq - theta)
-        grad_x = torch.empty_like(u_seq)
+        reduce_dims = [d for d in range(u_seq.ndim - 1) if d != 1]  # all but C of one step (N, C, L)
+        grad_x = torch.empty_like(u_seq)  # the only allocation of the whole sequence's size
+        grad_theta = u_seq.new_zeros(u_seq.shape[2]) if ctx.needs_input_grad[1] else None
+        # one timestep at a time: each step's temporaries are a T_S-th of the sequence, which the
+        # allocator reuses, where whole-sequence temporaries were mapped and faulted in afresh
+        # at every layer of every training step (docs/speed.md)
         for t in range(steps - 1, -1, -1):
+            surrogate = ctx.surrogate.derivative(u_seq[t] - theta)
             if t == steps - 1:
-                torch.mul(grad_out[t], surrogate[t], out=surrogate[t])
-                grad_x[t].copy_(surrogate[t])
-                continue
-            later = grad_x[t + 1]  # dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
-            reset_factor = theta if soft else u_seq[t]  # -dv[t]/ds[t]
-            grad_s = torch.addcmul(grad_out[t], reset_factor, later, value=-tau)
-            torch.mul(grad_s, surrogate[t], out=surrogate[t])
-            # + dv[t]/du[t] * tau * dL/du[t+1]: 1 (soft) or 1 - s[t] (hard)
-            torch.add(surrogate[t], later, alpha=tau, out=grad_x[t])
-            if not soft:
-                grad_x[t].addcmul_(s_seq[t], later, value=-tau)
-        grad_theta = None
-        if ctx.needs_input_grad[1]:
-            reduce_dims = [d for d in range(u_seq.ndim) if d != 2]  # all but C
-            grad_theta = -surrogate.sum(dim=reduce_dims)
-            if soft:  # dv[t]/dtheta = -s[t]
-                grad_theta -= tau * (s_seq[:-1] * grad_x[1:]).sum(dim=reduce_dims)
+                grad_x[t].copy_(grad_out[t])
+            else:  # grad_x[t + 1] is dL/du[t+1]; dL/dv[t] = tau * dL/du[t+1]
+                reset_factor = theta if soft else u_seq[t]  # -dv[t]/ds[t]
+                torch.addcmul(grad_out[t], reset_factor, grad_x[t + 1], value=-tau, out=grad_x[t])
+            grad_x[t].mul_(surrogate)  # dL/ds[t] * S'[t]
+            if grad_theta is not None:
+                grad_theta -= grad_x[t].sum(dim=reduce_dims)
+                if soft and t < steps - 1:  # dv[t]/dtheta = -s[t]
+                    grad_theta -= tau * (s_seq[t] * grad_x[t + 1]).sum(dim=reduce_dims)
+            if t < steps - 1:  # + dv[t]/du[t] * tau * dL/du[t+1]: 1 (soft) or 1 - s[t] (hard)
+                grad_x[t].add_(grad_x[t + 1], alpha=tau)
+                if not soft:
+                    grad_x[t].addcmul_(s_seq[t], grad_x[t + 1], value=-tau)
         return grad_x, grad_theta, None, None, None, None
 
 
