@@ -375,7 +375,9 @@ def main(argv: list[str] | None = None) -> None:
         parser = argparse.ArgumentParser(prog="python -m benchmarks.frontier plot")
         parser.add_argument("results", nargs="+", type=Path, help="JSON files written by this script")
         parser.add_argument("--output", type=Path, required=True, help="the figure; its .json beside it")
-        parser.add_argument("--metrics", nargs="+", choices=list(METRICS), help="rows of panels (default: all)")
+        parser.add_argument(
+            "--metrics", nargs="+", choices=list(METRICS), help="rows of panels (default: all)"
+        )
         parser.add_argument("--pricing", nargs="+", choices=list(PRICING), default=list(PRICING))
         args = parser.parse_args(argv[1:])
         rows = summarize(args.results)
