@@ -162,6 +162,12 @@ class Recipe:
         self.times[name] = round(self.times.get(name, 0.0) + time.perf_counter() - start, 1)
         (self.out / "wall_times.json").write_text(json.dumps(self.times, indent=2))
 
+    def dataset_flags(self) -> list[str]:
+        return [
+            f"--dataset.repo_id={self.args.repo_id}",
+            *([f"--dataset.root={self.args.root}"] if self.args.root else []),
+        ]
+
     def budget_flags(self) -> list[str]:
         b = BUDGETS[self.args.budget]
         flags = []
@@ -201,8 +207,7 @@ class Recipe:
             command = [
                 tool("lerobot-train"),
                 f"--config_path={config}",
-                f"--dataset.repo_id={self.args.repo_id}",
-                *([f"--dataset.root={self.args.root}"] if self.args.root else []),
+                *self.dataset_flags(),
                 "--env_eval_freq=0",
                 "--policy.push_to_hub=false",
                 f"--seed={self.args.seed}",
@@ -252,8 +257,7 @@ class Recipe:
         command = [
             tool("lerobot-sdp-energy"),
             f"--policy.path={finished_checkpoint(self.out / 'sdp')}",
-            f"--dataset.repo_id={self.args.repo_id}",
-            *([f"--dataset.root={self.args.root}"] if self.args.root else []),
+            *self.dataset_flags(),
             "--n-batches=2",
             f"--output-dir={out}",
         ]
