@@ -150,10 +150,10 @@ OUT_OF_RANGE = 10.0
 @ProcessorStepRegistry.register(name="sdp_out_of_range_warning")
 class OutOfRangeWarningStep(ObservationProcessorStep):
     """After the normalizer: a warning, once per feature, for a normalized observation beyond
-    +/- :data:`OUT_OF_RANGE`, far outside the training data's range. Never an error: the value is valid and the
-    policy acts on it, but it extrapolates there. A robot joint held still in every demonstration
-    and then moved is the usual cause. ``features`` maps each non-image observation key to its
-    normalization mode."""
+    +/- :data:`OUT_OF_RANGE`, far outside the training data's range. Never an error: the value is
+    valid and the policy acts on it, but it extrapolates there. A robot joint held still in every
+    demonstration and then moved is the usual cause. ``features`` maps each non-image observation
+    key to its normalization mode."""
 
     features: dict[str, str] = field(default_factory=dict)
 
