@@ -288,8 +288,10 @@ def main(
     run=run_variant,
     variants: list[str] = DEFAULT_VARIANTS,
     tag: str = "ablation",
+    check=parse_variant,
 ):
-    """The command line; a probe passes its own ``run(name)``, default ``variants`` and ``tag``."""
+    """The command line; a probe passes its own ``run(name)``, default ``variants`` and ``tag``,
+    and ``check(name)``, which raises ``ValueError`` on a variant it cannot run (None: no check)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset.repo_id", dest="repo_id", default="local/pusht_keypoints")
     parser.add_argument("--dataset.root", dest="root", required=True)
@@ -317,12 +319,11 @@ def main(
     parser.add_argument("--output", type=Path, default=Path("outputs/ablation"))
     parser.add_argument("--tag", default=tag, help="file stem of the JSON and figure")
     args = parser.parse_args(argv)
-    if run is run_variant:
-        for spec in args.variants:
-            try:
-                parse_variant(spec)
-            except ValueError as e:
-                parser.error(str(e))
+    for spec in args.variants if check is not None else ():  # before the data is loaded
+        try:
+            check(spec)
+        except ValueError as e:
+            parser.error(str(e))
 
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     features = dataset_to_policy_features(meta.features)

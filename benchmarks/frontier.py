@@ -57,8 +57,10 @@ DEFAULT_VARIANTS = [
 ]
 
 
-def denoiser_energy(policy, config, held_out: dict) -> dict:
-    """Operations per denoising step of one sample, and energy per chunk (uJ) at each pricing."""
+def denoiser_energy(policy, config, held_out: dict, steps: int = CHUNK_STEPS) -> dict:
+    """Operations per denoising step of one sample, and energy per chunk of ``steps`` denoising
+    steps (uJ) at each pricing; SDP's firing rates are measured with its sampler at its own
+    ``num_inference_steps``."""
     if isinstance(policy, SpikingDiffusionPolicy):
         obs = {k: v[:ENERGY_SAMPLES] for k, v in held_out.items() if k.startswith("observation.")}
         torch.manual_seed(0)
@@ -75,15 +77,17 @@ def denoiser_energy(policy, config, held_out: dict) -> dict:
         "float_macs_per_step": macs,
         "condition_macs_per_chunk": condition,
         "mean_firing_rate": rate,
-        "energy_uJ_per_chunk": chunk_energy(sops, macs, condition),
+        "energy_uJ_per_chunk": chunk_energy(sops, macs, condition, steps),
     }
 
 
-def chunk_energy(sops: float, macs: float, condition_macs: float) -> dict[str, float]:
-    """uJ per chunk of ``CHUNK_STEPS`` denoising steps and one pass of the condition, at each pricing."""
+def chunk_energy(
+    sops: float, macs: float, condition_macs: float, steps: int = CHUNK_STEPS
+) -> dict[str, float]:
+    """uJ per chunk of ``steps`` denoising steps and one pass of the condition, at each pricing."""
     return {
         preset: (
-            CHUNK_STEPS * (ENERGY_PRESETS_PJ[preset][0] * sops + ENERGY_PRESETS_PJ[preset][1] * macs)
+            steps * (ENERGY_PRESETS_PJ[preset][0] * sops + ENERGY_PRESETS_PJ[preset][1] * macs)
             + ENERGY_PRESETS_PJ[preset][1] * condition_macs
         )
         * 1e-6
@@ -118,11 +122,42 @@ COLORS = {
 
 
 METRICS = {  # name -> (axis label, higher is better)
-    "coverage": ("Push-T coverage (max reward), DDIM-10", True),
-    "success": ("Push-T success rate, DDIM-10", True),
+    "coverage": ("Push-T coverage (max reward)", True),
+    "success": ("Push-T success rate", True),
     "action_mse": ("held-out generated-action MSE", False),
     "held_out_loss": ("held-out denoising loss", False),
 }
+
+
+def lerobot_eval(policy: Path, steps: int, env_seed: int, episodes: int, out: Path) -> dict:
+    """Coverage and success of the saved policy ``policy`` in gym-pusht (keypoints) with DDIM-``steps``:
+    ``lerobot-eval``'s ``episodes`` episodes at ``env_seed`` into ``out``, or the ones already there."""
+    command = [
+        str(Path(sys.executable).parent / "lerobot-eval"),
+        f"--policy.path={policy}",
+        "--env.type=pusht",
+        "--env.obs_type=environment_state_agent_pos",
+        f"--eval.n_episodes={episodes}",
+        f"--eval.batch_size={episodes}",
+        "--eval.use_async_envs=false",
+        f"--seed={env_seed}",
+        "--policy.noise_scheduler_type=DDIM",
+        f"--policy.num_inference_steps={steps}",
+        f"--output_dir={out}",
+    ]
+    if not (out / "eval_info.json").is_file():  # else: this very command ran already
+        proc = subprocess.run(command, capture_output=True, text=True)
+        if proc.returncode:
+            raise RuntimeError(f"lerobot-eval failed for {policy}:\n{proc.stderr[-3000:]}")
+    overall = json.loads((out / "eval_info.json").read_text())["overall"]
+    if overall["n_episodes"] != episodes:
+        raise ValueError(f"{out} holds {overall['n_episodes']} episodes, not {episodes}: remove it")
+    return {
+        "coverage": overall["avg_max_reward"],
+        "success": overall["pc_success"] / 100,
+        "n_episodes": overall["n_episodes"],
+        "eval_s": overall["eval_s"],
+    }
 
 
 def closed_loop(path: Path, episodes: int, env_seeds: list[int], samplers: list[str]) -> None:
@@ -130,7 +165,6 @@ def closed_loop(path: Path, episodes: int, env_seeds: list[int], samplers: list[
     at each env seed, into ``path``'s results: ``closed_loop[sampler][env seed]``."""
     record = json.loads(path.read_text())
     folder = path.parent / path.stem
-    bin_dir = Path(sys.executable).parent
     for result in record["results"]:
         policy = folder / result["name"].replace(" ", "_")
         if not (policy / "config.json").is_file():
@@ -142,37 +176,10 @@ def closed_loop(path: Path, episodes: int, env_seeds: list[int], samplers: list[
                 if str(env_seed) in runs:
                     continue
                 out = policy.with_name(policy.name + ".eval") / f"ddim{steps}_seed{env_seed}"
-                command = [
-                    str(bin_dir / "lerobot-eval"),
-                    f"--policy.path={policy}",
-                    "--env.type=pusht",
-                    "--env.obs_type=environment_state_agent_pos",
-                    f"--eval.n_episodes={episodes}",
-                    f"--eval.batch_size={episodes}",
-                    "--eval.use_async_envs=false",
-                    f"--seed={env_seed}",
-                    "--policy.noise_scheduler_type=DDIM",
-                    f"--policy.num_inference_steps={steps}",
-                    f"--output_dir={out}",
-                ]
-                if not (out / "eval_info.json").is_file():  # else: this very command ran already
-                    proc = subprocess.run(command, capture_output=True, text=True)
-                    if proc.returncode:
-                        raise RuntimeError(f"lerobot-eval failed for {policy}:\n{proc.stderr[-3000:]}")
-                overall = json.loads((out / "eval_info.json").read_text())["overall"]
-                if overall["n_episodes"] != episodes:
-                    raise ValueError(
-                        f"{out} holds {overall['n_episodes']} episodes, not {episodes}: remove it"
-                    )
-                runs[str(env_seed)] = {
-                    "coverage": overall["avg_max_reward"],
-                    "success": overall["pc_success"] / 100,
-                    "n_episodes": overall["n_episodes"],
-                    "eval_s": overall["eval_s"],
-                }
+                runs[str(env_seed)] = lerobot_eval(policy, steps, env_seed, episodes, out)
                 print(
                     f"{result['name']:<40} {sampler} env seed {env_seed}: coverage "
-                    f"{overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}%"
+                    f"{runs[str(env_seed)]['coverage']:.3f}, success {runs[str(env_seed)]['success']:.0%}"
                 )
                 record.setdefault("closed_loop_provenance", provenance())
                 path.write_text(json.dumps(record, indent=2, default=str))  # after every eval: resumable
@@ -283,9 +290,12 @@ def label(name: str) -> str:
     return name.replace(" spike_rate_target=", " above rate ")
 
 
-def plot(rows: list[dict], path: Path, title: str, metrics=None, pricing=PRICING) -> None:
+def plot(
+    rows: list[dict], path: Path, title: str, metrics=None, pricing=PRICING, sampler=f"DDIM-{CHUNK_STEPS}"
+) -> None:
     """Each metric (rows of panels; ``metrics``: a subset of :data:`METRICS`) against energy per
-    chunk at each pricing (columns; ``pricing``: a subset of :data:`PRICING`).
+    chunk at each pricing (columns; ``pricing``: a subset of :data:`PRICING`); ``sampler`` names
+    the chunk's denoising steps on the axes.
 
     Each family's Pareto frontier is drawn as a line and its points are labelled; the points
     off it are drawn faint and left unlabelled, so that the labels stay legible.
@@ -305,6 +315,7 @@ def plot(rows: list[dict], path: Path, title: str, metrics=None, pricing=PRICING
         squeeze=False,
     )
     for (metric, (metric_name, higher)), axes_row in zip(metrics.items(), axes, strict=True):
+        metric_name += f", {sampler}" if metric in ("coverage", "success") else ""
         for ax, preset in zip(axes_row, pricing, strict=True):
             for fam, color in COLORS.items():
                 members = [r for r in rows if r["family"] == fam and metric in r]
@@ -331,7 +342,7 @@ def plot(rows: list[dict], path: Path, title: str, metrics=None, pricing=PRICING
             ax.set_xscale("log")
             ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-            ax.set_xlabel(f"denoiser energy per action chunk, uJ ({CHUNK_STEPS} steps, {preset}; log)")
+            ax.set_xlabel(f"denoiser energy per action chunk, uJ ({sampler}, {preset}; log)")
             ax.set_title(f"{metric_name}, priced {preset}", fontsize=9)
             ax.grid(alpha=0.3, which="both")
         axes_row[0].set_ylabel(f"{metric_name} ({'higher' if higher else 'lower'} is better)", fontsize=8)
@@ -351,7 +362,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.add_argument("--episodes", type=int, default=50, help="episodes per env seed")
         parser.add_argument("--env-seeds", type=int, nargs="+", default=[1000, 2000])
         parser.add_argument(
-            "--samplers", nargs="+", default=["DDIM-10"], choices=["DDIM-10", "DDIM-4", "DDIM-2"]
+            "--samplers", nargs="+", default=["DDIM-10"], choices=["DDIM-10", "DDIM-6", "DDIM-4", "DDIM-2"]
         )
         args = parser.parse_args(argv[1:])
         if args.episodes < 1:
@@ -394,8 +405,6 @@ def main(argv: list[str] | None = None) -> None:
         args.output.with_suffix(".json").write_text(json.dumps(summary, indent=2))
         print(f"wrote {args.output} and {args.output.with_suffix('.json')}")
         return
-    for spec in [a for a in argv if a.startswith(("sdp", "ann"))]:
-        ablation.parse_variant(spec)  # a bad variant fails before the data is loaded
     ablation.main(argv, run=run_variant, variants=DEFAULT_VARIANTS, tag="frontier")
 
 

@@ -12,6 +12,7 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from lerobot_sdp.spiking import RESETS, SURROGATES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
+READOUTS = ("spikes", "membrane")
 
 
 @PreTrainedConfig.register_subclass("sdp")
@@ -89,6 +90,11 @@ class SpikingDiffusionConfig(DiffusionConfig):
             are close to a linear function of the observed state, which the spike code carries
             to the output only coarsely. Float MACs per denoiser call: condition size x horizon x
             action size. Not in the paper.
+        readout: what the decoding block reads. ``"spikes"``: the last layer's spikes (the
+            paper's Fig. 4(b)). ``"membrane"``: the membrane potential of a last layer that
+            integrates its current without firing (``ConvNormIntegrator``), so the output is not
+            quantized by that layer's spikes; the decoding conv's T_S x C0 x A x horizon MACs
+            per denoiser call are then float MACs. Not in the paper.
         spike_rate_weight: weight w of a spike budget added to the training loss,
             w * max(0, r - spike_rate_target), where r is the mean over LIF layers of their
             firing rate in the training forward (differentiable through the surrogate). Fewer
@@ -148,6 +154,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
     threshold_stagger: float = 0.5
     norm_over_time: bool = True
     condition_skip: bool = True
+    readout: str = "spikes"
     spike_rate_weight: float = 0.0
     spike_rate_target: float = 0.0
     teacher_path: str | None = None
@@ -197,6 +204,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`surrogate_window` must be > 0, got {self.surrogate_window}.")
         if self.surrogate_alpha is not None and not self.surrogate_alpha > 0.0:
             raise ValueError(f"`surrogate_alpha` must be > 0 or None, got {self.surrogate_alpha}.")
+        if self.readout not in READOUTS:
+            raise ValueError(f"`readout` must be one of {READOUTS}, got {self.readout!r}.")
         if not self.threshold_stagger >= 0.0:
             raise ValueError(f"`threshold_stagger` must be >= 0, got {self.threshold_stagger}.")
         if not (math.isfinite(self.spike_rate_weight) and self.spike_rate_weight >= 0.0):

@@ -3,11 +3,12 @@
     noisy action (B, H, A) ──► TemporalEncodingBlock ──► spikes (T_S, B, C0, H)
         ──► [ResBlock, ResBlock, Downsample] per level ──► mid ResBlocks
         ──► [cat skip, ResBlock, ResBlock, Upsample] per level ──► ConvNormLIF
+            (ConvNormIntegrator with readout="membrane": a float membrane potential)
         ──► TemporalDecodingBlock (+ a linear map of the condition, with condition_skip)
         ──► noise estimate (B, H, A)
 
 Every tensor passed between blocks, skip connections included, is binary {0, 1} of shape
-(T_S, B, C, L). Inside a block, T_S is folded into the batch for the convs and FiLM, and for
+(T_S, B, C, L), but for the membrane readout's output. Inside a block, T_S is folded into the batch for the convs and FiLM, and for
 the GroupNorms unless ``norm_over_time``; only the LIF membrane update walks over T_S. The
 diffusion-step + observation condition is float and broadcast over T_S. Without autograd its
 linear maps are not recomputed at every denoising step (:meth:`SpikingConditionalUnet1d.condition`).
@@ -162,6 +163,29 @@ class ConvNormLIF(nn.Module):
         return self.lif(self.norm(unfold_time(self.conv(fold_time(spikes)), t)))
 
 
+class ConvNormIntegrator(nn.Module):
+    """Spikes -> conv -> GroupNorm -> leaky integrator -> membrane potential (float).
+
+    The LIF's charge step (Eq. 4) without fire or reset: u[t] = tau * u[t-1] + x[t], u[-1] = 0.
+    A non-spiking readout layer, so the decoding block reads a float membrane potential rather
+    than the last layer's spikes (``readout="membrane"``); its 1x1 conv then does float MACs.
+    """
+
+    def __init__(self, conv: nn.Module, out_channels: int, config):
+        super().__init__()
+        self.conv = conv
+        self.norm = SpikeGroupNorm(config.n_groups, out_channels, config.norm_over_time)
+        self.tau = config.lif_tau
+
+    def forward(self, spikes: Tensor) -> Tensor:
+        current = self.norm(unfold_time(self.conv(fold_time(spikes)), spikes.shape[0]))
+        u, membrane = torch.zeros_like(current[0]), []
+        for x in current:
+            u = self.tau * u + x  # charge
+            membrane.append(u)
+        return torch.stack(membrane)
+
+
 class SpikingConditionalResidualBlock1d(nn.Module):
     """conv1 -> GN -> FiLM -> LIF -> conv2 -> GN, + residual(x), summed as floats, -> LIF.
 
@@ -234,7 +258,8 @@ class TemporalEncodingBlock(nn.Module):
 
 
 class TemporalDecodingBlock(nn.Module):
-    """Spikes (T_S, B, C0, H) -> static noise estimate (B, A, H) (the paper's Fig. 4(b)).
+    """Spikes (T_S, B, C0, H) -> static noise estimate (B, A, H) (the paper's Fig. 4(b)); or the
+    membrane potential of a non-spiking last layer, of the same shape (``readout="membrane"``).
 
     A 1x1 conv per timestep (shared weights, T_S folded into the batch), then a learnable
     weighted sum over T_S, initialised to the mean. With ``cond_dim`` (``condition_skip``) a
@@ -272,7 +297,7 @@ class SpikingConditionalUnet1d(nn.Module):
         config: a :class:`~lerobot_sdp.configuration_sdp.SpikingDiffusionConfig` (uses
             ``down_dims``, ``kernel_size``, ``n_groups``, ``diffusion_step_embed_dim``,
             ``use_film_scale_modulation``, ``snn_timesteps``, ``gradient_checkpointing``,
-            ``condition_skip`` with ``horizon``, and the LIF fields).
+            ``condition_skip`` with ``horizon``, ``readout`` and the LIF fields).
         global_cond_dim: size of the flattened observation feature.
     """
 
@@ -316,7 +341,8 @@ class SpikingConditionalUnet1d(nn.Module):
             )
 
         k = config.kernel_size
-        self.final_conv = ConvNormLIF(Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
+        final = ConvNormLIF if config.readout == "spikes" else ConvNormIntegrator
+        self.final_conv = final(Conv1d(dims[0], dims[0], k, padding=k // 2), dims[0], config)
         self.decoder = TemporalDecodingBlock(
             dims[0],
             action_dim,

@@ -280,6 +280,17 @@ def test_the_condition_skip_is_counted_once_per_chunk():
     assert report.condition_macs_per_chunk - without.condition_macs_per_chunk == 36 * 16 * 2
 
 
+def test_the_membrane_readouts_decoding_conv_is_priced_as_float_macs():
+    """T_S x C0 x A x horizon = 4 x 32 x 2 x 16 MACs per step, where the spike readout accumulates."""
+    spikes = measure_energy(_policy(), _obs_batches(), progress=False)
+    membrane = measure_energy(_policy(readout="membrane"), _obs_batches(), progress=False)
+    assert {r.name: r.kind for r in spikes.snn_layers}["decoder.conv"] == "spike"
+    row = {r.name: r for r in membrane.snn_layers}["decoder.conv"]
+    assert row.kind == "float" and row.sops == 0 and row.float_macs == 4 * 32 * 2 * 16
+    assert membrane.snn_float_macs - spikes.snn_float_macs == 4 * 32 * 2 * 16
+    assert "final_conv.lif" not in membrane.thresholds and "final_conv.lif" in spikes.thresholds
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

@@ -70,6 +70,7 @@ def test_defaults_are_the_pusht_lowdim_recipe():
         ("surrogate_alpha", -1.0, "surrogate_alpha"),
         ("threshold_lr", -1e-3, "threshold_lr"),
         ("threshold_stagger", -0.5, "threshold_stagger"),
+        ("readout", "potential", r"`readout` must be one of \(.spikes., .membrane.\), got .potential."),
         ("down_dims", (30, 64, 128), "n_groups"),
         ("n_action_steps", 16, "n_action_steps"),
         # DiffusionConfig's own fields, which failed deep in LeRobot or the U-Net before

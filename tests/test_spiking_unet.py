@@ -6,14 +6,17 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUn
 from torch import nn
 
 from lerobot_sdp import SpikingDiffusionPolicy
-from lerobot_sdp.spiking import SURROGATES
+from lerobot_sdp.spiking import SURROGATES, LIFNode
 from lerobot_sdp.spiking_unet import (
     Conv1d,
+    ConvNormIntegrator,
     ConvNormLIF,
     SpikeGroupNorm,
     SpikingConditionalResidualBlock1d,
     SpikingConditionalUnet1d,
     TemporalDecodingBlock,
+    fold_time,
+    unfold_time,
 )
 
 from .conftest import pusht_batch, small_config
@@ -408,3 +411,51 @@ def test_no_block_is_frozen_with_the_condition_skip():
     policy = SpikingDiffusionPolicy(small_config(condition_skip=True))
     assert _frozen_tensors(policy) == []
     assert policy.spiking_unet.decoder.condition_skip.weight.grad.abs().sum() > 0
+
+
+def test_the_membrane_readout_is_the_lif_charge_without_fire_or_reset():
+    """u[t] = tau * u[t-1] + x[t] on the conv's normalized current, passed on as floats."""
+    config = small_config(readout="membrane", lif_tau=0.25)
+    torch.manual_seed(0)
+    layer = ConvNormIntegrator(Conv1d(8, 16, 3, padding=1), 16, config)
+    spikes = (torch.rand(4, 2, 8, 6) < 0.4).float()
+    current = layer.norm(unfold_time(layer.conv(fold_time(spikes)), 4))
+    expected = [current[0]]
+    for x in current[1:]:
+        expected.append(0.25 * expected[-1] + x)
+    membrane = layer(spikes)
+    assert torch.allclose(membrane, torch.stack(expected), atol=1e-6)
+    assert not _is_binary(membrane) and (membrane < 0).any()  # neither spikes nor rectified
+    assert not any(isinstance(m, LIFNode) for m in layer.modules())
+
+
+def test_the_membrane_readout_feeds_the_decoder_floats_and_every_other_conv_spikes():
+    unet, _ = _unet(readout="membrane")
+    assert isinstance(unet.final_conv, ConvNormIntegrator)
+    binary = {}
+
+    def record(name):
+        def hook(module, args):
+            binary[name] = _is_binary(args[0])
+
+        return hook
+
+    for name, m in unet.named_modules():
+        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)):
+            m.register_forward_pre_hook(record(name))
+    out = unet(*_inputs())
+    floats = {name for name, b in binary.items() if not b}
+    assert floats == {"encoder.conv", "decoder.conv"}
+    out.square().mean().backward()  # the readout's gradient is exact: no surrogate in the way
+    assert unet.final_conv.conv.weight.grad.abs().sum() > 0
+
+
+def test_a_spike_readout_checkpoint_does_not_load_as_a_membrane_readout(tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    torch.manual_seed(0)
+    SpikingDiffusionPolicy(small_config()).save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    config.readout = "membrane"  # the weights hold the last layer's thresholds, which it has none of
+    with pytest.raises(ValueError, match="unexpected keys.*final_conv.lif"):
+        SpikingDiffusionPolicy.from_pretrained(tmp_path, config=config)

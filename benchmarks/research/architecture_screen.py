@@ -119,5 +119,10 @@ def run_variant(name: str) -> dict:
     return result
 
 
+def check(name: str) -> None:
+    if name not in SCREEN:
+        ablation.parse_variant(name)
+
+
 if __name__ == "__main__":
-    ablation.main(run=run_variant, variants=["ann", *SCREEN], tag="architecture_screen")
+    ablation.main(run=run_variant, variants=["ann", *SCREEN], tag="architecture_screen", check=check)

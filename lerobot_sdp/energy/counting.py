@@ -184,9 +184,13 @@ def count_ann_twin(config, global_cond_dim: int) -> tuple[list[LayerCount], floa
 
 
 def spike_input_layers(unet) -> set[str]:
-    """Every conv of the spiking U-Net but the encoding conv takes spikes; every Linear takes floats."""
+    """Every conv of the spiking U-Net takes spikes but the encoding conv, and the decoding conv
+    under the membrane readout (it reads a float membrane potential); every Linear takes floats."""
+    float_convs = [unet.encoder.conv]
+    if unet.config.readout == "membrane":
+        float_convs.append(unet.decoder.conv)
     return {
         name
         for name, m in unet.named_modules()
-        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and m is not unet.encoder.conv
+        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and not any(m is c for c in float_convs)
     }

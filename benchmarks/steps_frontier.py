@@ -1,0 +1,188 @@
+"""The accuracy-energy front over width and denoising steps: trained checkpoints at DDIM-2 to 10.
+
+    python -m benchmarks.steps_frontier eval benchmarks/results/steps_frontier/train_with_teacher.json \\
+        --dataset.root outputs/data/pusht_keypoints \\
+        --policy "ANN (64,128,256)=outputs/train_with_teacher/ann/checkpoints/last/pretrained_model" \\
+        --policy "SDP recipe (64,128,256)=outputs/train_with_teacher/sdp/checkpoints/last/pretrained_model" \\
+        --samplers DDIM-2 DDIM-4 DDIM-6 DDIM-10 --env-seeds 1000 2000 3000 --episodes 100
+    python -m benchmarks.steps_frontier plot benchmarks/results/steps_frontier/*.json \\
+        --output benchmarks/results/steps_frontier/steps_frontier.png
+
+A policy's energy per action chunk falls with its denoising steps as fast as with its width, so
+each (policy, sampler) pair is one point of its family's front. ``eval`` takes saved policies
+(``lerobot-train``'s ``pretrained_model`` folders, or ``benchmarks.frontier --save``'s), and for
+each sampler:
+
+* prices a chunk of that many steps at fp32 and int8 (``benchmarks.frontier.denoiser_energy``:
+  SDP's firing rates measured with that very sampler on ``--energy-samples`` dataset frames;
+  the ANN's MACs counted on its U-Net);
+* runs ``lerobot-eval`` with ``--policy.num_inference_steps`` at each env seed.
+
+The record is written after every evaluation, so a stopped run resumes where it stopped.
+``plot`` draws coverage and success against energy, one point per (policy, sampler) with its
+mean and range over env seeds, and each family's Pareto front over all its points.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+from lerobot.policies.factory import make_pre_post_processors
+
+from benchmarks import frontier
+from benchmarks.common import provenance
+
+SAMPLERS = ("DDIM-2", "DDIM-4", "DDIM-6", "DDIM-10")
+
+
+def load_policy(path: Path, steps: int):
+    """The saved policy at ``path`` with the sampler ``lerobot_eval`` gives it: DDIM-``steps``."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    from lerobot_sdp import SpikingDiffusionPolicy
+
+    config = PreTrainedConfig.from_pretrained(path)
+    cls = {"sdp": SpikingDiffusionPolicy, "diffusion": DiffusionPolicy}.get(config.type)
+    if cls is None:
+        raise ValueError(f"{path}: a {config.type!r} policy; this benchmark prices 'sdp' and 'diffusion'")
+    config.noise_scheduler_type, config.num_inference_steps = "DDIM", steps
+    return cls.from_pretrained(path, config=config)
+
+
+def family(policy) -> str:
+    config = policy.config
+    if config.type == "diffusion":
+        return "ANN (LeRobot diffusion)"
+    return frontier.family(
+        {
+            "policy": "sdp",
+            "overrides": {k: getattr(config, k) for k in ("init_from", "teacher_path", "spike_rate_weight")},
+        }
+    )
+
+
+def price(path: Path, steps: int, repo_id: str, root: str, samples: int) -> dict:
+    """``frontier.denoiser_energy`` of the policy at ``path`` for a chunk of DDIM-``steps``."""
+    from lerobot_sdp.energy.cli import load_batches
+
+    policy = load_policy(path, steps)
+    preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    batch = load_batches(policy, preprocessor, repo_id, root, 1, samples, seed=0)[0]
+    energy = frontier.denoiser_energy(policy, policy.config, batch, steps)
+    return {"family": family(policy), "down_dims": list(policy.config.down_dims), **energy}
+
+
+def evaluate(args) -> None:
+    record = json.loads(args.record.read_text()) if args.record.is_file() else {"policies": []}
+    args.record.parent.mkdir(parents=True, exist_ok=True)
+    record.setdefault("provenance", provenance())
+    record["setup"] = {k: v for k, v in vars(args).items() if k not in ("record", "policy", "command")}
+    by_name = {p["name"]: p for p in record["policies"]}
+    for spec in args.policy:
+        name, sep, path = spec.partition("=")
+        if not sep or not (Path(path) / "config.json").is_file():
+            raise SystemExit(
+                f"--policy {spec!r}: give NAME=FOLDER, a folder with a saved policy's config.json"
+            )
+        entry = by_name.setdefault(name, {"name": name, "path": path, "samplers": {}})
+        if entry not in record["policies"]:
+            record["policies"].append(entry)
+    for entry in record["policies"]:
+        if entry["name"] not in [s.partition("=")[0] for s in args.policy]:
+            continue
+        path = Path(entry["path"])
+        for sampler in args.samplers:
+            steps = int(sampler.removeprefix("DDIM-"))
+            point = entry["samplers"].setdefault(sampler, {})
+            if "energy_uJ_per_chunk" not in point:
+                torch.manual_seed(0)
+                point.update(price(path, steps, args.repo_id, args.root, args.energy_samples))
+                args.record.write_text(json.dumps(record, indent=2, default=str))
+            runs = point.setdefault("closed_loop", {})
+            for env_seed in args.env_seeds:
+                if str(env_seed) in runs:
+                    continue
+                out = (
+                    args.record.parent
+                    / args.record.stem
+                    / entry["name"].replace(" ", "_")
+                    / f"ddim{steps}_seed{env_seed}"
+                )
+                runs[str(env_seed)] = frontier.lerobot_eval(path, steps, env_seed, args.episodes, out)
+                print(
+                    f"{entry['name']:<32} {sampler:<8} env seed {env_seed}: coverage "
+                    f"{runs[str(env_seed)]['coverage']:.3f}, success {runs[str(env_seed)]['success']:.0%}, "
+                    f"{point['energy_uJ_per_chunk']['fp32-45nm']:.1f} uJ",
+                    flush=True,
+                )
+                args.record.write_text(json.dumps(record, indent=2, default=str))  # resumable
+
+
+def rows(paths: list[Path]) -> list[dict]:
+    """One row per (policy, sampler): energy, and coverage and success over env seeds (mean, range)."""
+    out = []
+    for path in paths:
+        for entry in json.loads(Path(path).read_text())["policies"]:
+            for sampler, point in entry["samplers"].items():
+                runs = list(point.get("closed_loop", {}).values())
+                if not runs:
+                    continue
+                row = {
+                    "name": f"{entry['name']} {sampler}",
+                    "family": point["family"],
+                    "energy_uJ_per_chunk": point["energy_uJ_per_chunk"],
+                    "env_seeds": sorted(point["closed_loop"]),
+                    "closed_loop_episodes": sum(r["n_episodes"] for r in runs),
+                }
+                for metric in ("coverage", "success"):
+                    values = [r[metric] for r in runs]
+                    row[metric] = sum(values) / len(values)
+                    row[f"{metric}_range"] = [min(values), max(values)]
+                out.append(row)
+    return sorted(out, key=lambda r: (r["family"], r["energy_uJ_per_chunk"]["fp32-45nm"]))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.steps_frontier", description=__doc__.split("\n\n")[0]
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    ev = sub.add_parser("eval", help="price and lerobot-eval each policy at each sampler")
+    ev.add_argument("record", type=Path, help="the JSON to write (resumed when it exists)")
+    ev.add_argument("--policy", action="append", required=True, help="NAME=FOLDER of a saved policy; repeat")
+    ev.add_argument("--dataset.repo_id", dest="repo_id", default="local/pusht_keypoints")
+    ev.add_argument("--dataset.root", dest="root", required=True, help="frames for SDP's firing rates")
+    ev.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=SAMPLERS)
+    ev.add_argument("--env-seeds", type=int, nargs="+", default=[1000, 2000, 3000])
+    ev.add_argument("--episodes", type=int, default=100, help="episodes per env seed")
+    ev.add_argument("--energy-samples", type=int, default=frontier.ENERGY_SAMPLES)
+    pl = sub.add_parser("plot", help="coverage and success against energy, each family's front")
+    pl.add_argument("records", nargs="+", type=Path)
+    pl.add_argument("--output", type=Path, required=True, help="the figure; its .json beside it")
+    args = parser.parse_args(argv)
+    if args.command == "eval":
+        if args.episodes < 1:
+            parser.error(f"--episodes must be >= 1, got {args.episodes}")
+        evaluate(args)
+        return
+    if args.output.with_suffix(".json").resolve() in [p.resolve() for p in args.records]:
+        parser.error(
+            f"--output {args.output}: its .json would overwrite the record it reads; name it otherwise"
+        )
+    table = rows(args.records)
+    seeds = sorted({s for r in table for s in r["env_seeds"]})
+    title = (
+        f"Push-T, each policy at DDIM-2/4/6/10; points: mean over env seeds {', '.join(seeds)}, "
+        "bars: their range (one training seed each); lines: each family's Pareto front"
+    )
+    frontier.plot(table, args.output, title, ["coverage", "success"], sampler="DDIM-2 to 10")
+    args.output.with_suffix(".json").write_text(
+        json.dumps({"sources": [str(p) for p in args.records], "rows": table}, indent=2)
+    )
+    print(f"wrote {args.output} and {args.output.with_suffix('.json')}")
+
+
+if __name__ == "__main__":
+    main()
