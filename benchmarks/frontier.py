@@ -118,6 +118,7 @@ COLORS = {
     "SDP + spike budget": "tab:green",
     "SDP + ANN teacher": "tab:purple",
     "SDP + ANN warm start": "tab:blue",
+    "SDP + float refiner": "tab:red",
 }
 
 

@@ -121,26 +121,31 @@ def evaluate(args) -> None:
 
 
 def rows(paths: list[Path]) -> list[dict]:
-    """One row per (policy, sampler): energy, and coverage and success over env seeds (mean, range)."""
-    out = []
+    """One row per (policy, sampler), and per point of a ``benchmarks.research.hybrid_screen``
+    record: energy, and coverage and success over env seeds (mean, range)."""
+    points = []
     for path in paths:
-        for entry in json.loads(Path(path).read_text())["policies"]:
-            for sampler, point in entry["samplers"].items():
-                runs = list(point.get("closed_loop", {}).values())
-                if not runs:
-                    continue
-                row = {
-                    "name": f"{entry['name']} {sampler}",
-                    "family": point["family"],
-                    "energy_uJ_per_chunk": point["energy_uJ_per_chunk"],
-                    "env_seeds": sorted(point["closed_loop"]),
-                    "closed_loop_episodes": sum(r["n_episodes"] for r in runs),
-                }
-                for metric in ("coverage", "success"):
-                    values = [r[metric] for r in runs]
-                    row[metric] = sum(values) / len(values)
-                    row[f"{metric}_range"] = [min(values), max(values)]
-                out.append(row)
+        record = json.loads(Path(path).read_text())
+        for entry in record.get("policies", []):
+            points += [{"name": f"{entry['name']} {s}", **p} for s, p in entry["samplers"].items()]
+        points += record.get("points", [])
+    out = []
+    for point in points:
+        runs = list(point.get("closed_loop", {}).values())
+        if not runs:
+            continue
+        row = {
+            "name": point["name"],
+            "family": point["family"],
+            "energy_uJ_per_chunk": point["energy_uJ_per_chunk"],
+            "env_seeds": sorted(point["closed_loop"]),
+            "closed_loop_episodes": sum(r["n_episodes"] for r in runs),
+        }
+        for metric in ("coverage", "success"):
+            values = [r[metric] for r in runs]
+            row[metric] = sum(values) / len(values)
+            row[f"{metric}_range"] = [min(values), max(values)]
+        out.append(row)
     return sorted(out, key=lambda r: (r["family"], r["energy_uJ_per_chunk"]["fp32-45nm"]))
 
 
