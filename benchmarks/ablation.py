@@ -19,8 +19,8 @@ own process with one torch thread, ``--jobs`` at a time, on episodes 0-195 with 
 * with ``--ema-power``, both scores again for an exponential moving average of the weights
   (``ema_*`` keys), tracked beside the trained ones.
 
-The optimizer and LR schedule are the config's own presets (Adam, cosine), with the warmup
-scaled to the budget (``--warmup``). Writes ``<tag>.json`` and ``<tag>.png`` to ``--output``.
+The optimizer and LR schedule are the config's own presets (Adam, cosine), warmup included:
+500 steps, as ``lerobot-train`` trains (``--warmup`` sets another). Writes ``<tag>.json`` and ``<tag>.png`` to ``--output``.
 """
 
 import argparse
@@ -296,7 +296,12 @@ def main(
     parser.add_argument("--dataset.repo_id", dest="repo_id", default="local/pusht_keypoints")
     parser.add_argument("--dataset.root", dest="root", required=True)
     parser.add_argument("--steps", type=int, default=400)
-    parser.add_argument("--warmup", type=int, default=50)
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=DiffusionConfig.scheduler_warmup_steps,
+        help="LR warmup steps (default: LeRobot's Diffusion preset, as lerobot-train trains)",
+    )
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--down-dims", type=int, nargs="+", default=[64, 128, 256])
     parser.add_argument("--embed", type=int, default=128)
