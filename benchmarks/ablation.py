@@ -20,7 +20,8 @@ own process with one torch thread, ``--jobs`` at a time, on episodes 0-195 with 
   (``ema_*`` keys), tracked beside the trained ones.
 
 The optimizer and LR schedule are the config's own presets (Adam, cosine), warmup included:
-500 steps, as ``lerobot-train`` trains (``--warmup`` sets another). Writes ``<tag>.json`` and ``<tag>.png`` to ``--output``.
+500 steps, as ``lerobot-train`` trains (``--warmup`` sets another). Writes ``<tag>.json`` and
+``<tag>.png`` to ``--output``.
 """
 
 import argparse
