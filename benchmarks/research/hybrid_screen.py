@@ -60,6 +60,7 @@ def main(argv: list[str] | None = None) -> None:
                 energy = {p: sdp_part[p] + ann_part[p] + conditions[p] for p in frontier.PRICING}
                 point = {"name": label, "sdp": str(args.sdp), "refiner": path, "refiner_steps": k}
                 point.update(family="SDP + float refiner", energy_uJ_per_chunk=energy, closed_loop={})
+                point["provenance"] = provenance()  # a record may gather points of several commands
                 record["points"].append(point)
             for env_seed in args.env_seeds:
                 if str(env_seed) in point["closed_loop"]:
