@@ -130,11 +130,14 @@ METRICS = {  # name -> (axis label, higher is better)
 }
 
 
-def lerobot_eval(policy: Path, steps: int, env_seed: int, episodes: int, out: Path) -> dict:
+def lerobot_eval(
+    policy: Path, steps: int, env_seed: int, episodes: int, out: Path, tool: list[str] | None = None
+) -> dict:
     """Coverage and success of the saved policy ``policy`` in gym-pusht (keypoints) with DDIM-``steps``:
-    ``lerobot-eval``'s ``episodes`` episodes at ``env_seed`` into ``out``, or the ones already there."""
+    ``lerobot-eval``'s ``episodes`` episodes at ``env_seed`` into ``out``, or the ones already there.
+    ``tool``: the command that takes ``lerobot-eval``'s arguments (default: ``lerobot-eval``)."""
     command = [
-        str(Path(sys.executable).parent / "lerobot-eval"),
+        *(tool or [str(Path(sys.executable).parent / "lerobot-eval")]),
         f"--policy.path={policy}",
         "--env.type=pusht",
         "--env.obs_type=environment_state_agent_pos",

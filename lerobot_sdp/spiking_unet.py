@@ -8,8 +8,9 @@
         ──► noise estimate (B, H, A)
 
 Every tensor passed between blocks, skip connections included, is binary {0, 1} of shape
-(T_S, B, C, L), but for the membrane readout's output. Inside a block, T_S is folded into the batch for the convs and FiLM, and for
-the GroupNorms unless ``norm_over_time``; only the LIF membrane update walks over T_S. The
+(T_S, B, C, L), but for the membrane readout's output. Inside a block, T_S is folded into the
+batch for the convs and FiLM, and for the GroupNorms unless ``norm_over_time``; only the LIF
+membrane update walks over T_S. The
 diffusion-step + observation condition is float and broadcast over T_S. Without autograd its
 linear maps are not recomputed at every denoising step (:meth:`SpikingConditionalUnet1d.condition`).
 

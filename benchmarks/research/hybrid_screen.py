@@ -16,7 +16,6 @@ k refiner steps, plus both condition passes, at fp32 and int8.
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -66,26 +65,11 @@ def main(argv: list[str] | None = None) -> None:
                 if str(env_seed) in point["closed_loop"]:
                     continue
                 out = args.record.parent / args.record.stem / label.replace(" ", "_") / f"seed{env_seed}"
-                if not (out / "eval_info.json").is_file():
-                    command = [
-                        sys.executable, "-m", "benchmarks.research.denoiser_swap_eval",
-                        "--ann", path, "--ann-below", str(below), "--",
-                        f"--policy.path={args.sdp}", "--env.type=pusht",
-                        "--env.obs_type=environment_state_agent_pos",
-                        f"--eval.n_episodes={args.episodes}", f"--eval.batch_size={args.episodes}",
-                        "--eval.use_async_envs=false", f"--seed={env_seed}",
-                        "--policy.noise_scheduler_type=DDIM", f"--policy.num_inference_steps={STEPS}",
-                        f"--output_dir={out}",
-                    ]  # fmt: skip
-                    proc = subprocess.run(command, capture_output=True, text=True)
-                    if proc.returncode:
-                        raise RuntimeError(f"{label}, env seed {env_seed}:\n{proc.stderr[-3000:]}")
-                overall = json.loads((out / "eval_info.json").read_text())["overall"]
-                point["closed_loop"][str(env_seed)] = {
-                    "coverage": overall["avg_max_reward"],
-                    "success": overall["pc_success"] / 100,
-                    "n_episodes": overall["n_episodes"],
-                }
+                swap = [sys.executable, "-m", "benchmarks.research.denoiser_swap_eval", "--ann", path]
+                swap += ["--ann-below", str(below), "--"]
+                point["closed_loop"][str(env_seed)] = frontier.lerobot_eval(
+                    args.sdp, STEPS, env_seed, args.episodes, out, tool=swap
+                )
                 print(f"{label}: env seed {env_seed}: {point['closed_loop'][str(env_seed)]}", flush=True)
                 args.record.write_text(json.dumps(record, indent=2))
 
