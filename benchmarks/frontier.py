@@ -60,13 +60,15 @@ DEFAULT_VARIANTS = [
 def denoiser_energy(policy, config, held_out: dict, steps: int = CHUNK_STEPS) -> dict:
     """Operations per denoising step of one sample, and energy per chunk of ``steps`` denoising
     steps (uJ) at each pricing; SDP's firing rates are measured with its sampler at its own
-    ``num_inference_steps``."""
+    ``num_inference_steps``. A hybrid SDP's refiner steps are its MACs, counted as it runs."""
+    refiner_steps, refiner_macs = 0, 0.0
     if isinstance(policy, SpikingDiffusionPolicy):
         obs = {k: v[:ENERGY_SAMPLES] for k, v in held_out.items() if k.startswith("observation.")}
         torch.manual_seed(0)
         report = measure_energy(policy, [obs], progress=False)
         sops, macs, rate = report.sops, report.snn_float_macs, report.totals()["mean_firing_rate"]
         condition = report.condition_macs_per_chunk
+        refiner_steps, refiner_macs = report.refiner_steps, report.refiner_macs_per_chunk
     else:
         unet = policy.diffusion.unet
         cond_dim = unet.down_modules[0][0].cond_encoder[-1].in_features - config.diffusion_step_embed_dim
@@ -77,7 +79,9 @@ def denoiser_energy(policy, config, held_out: dict, steps: int = CHUNK_STEPS) ->
         "float_macs_per_step": macs,
         "condition_macs_per_chunk": condition,
         "mean_firing_rate": rate,
-        "energy_uJ_per_chunk": chunk_energy(sops, macs, condition, steps),
+        **({"refiner_steps": refiner_steps, "refiner_macs_per_chunk": refiner_macs} if refiner_steps else {}),
+        # the refiner's MACs run once per chunk in all: priced as the condition's are
+        "energy_uJ_per_chunk": chunk_energy(sops, macs, condition + refiner_macs, steps - refiner_steps),
     }
 
 
@@ -131,11 +135,18 @@ METRICS = {  # name -> (axis label, higher is better)
 
 
 def lerobot_eval(
-    policy: Path, steps: int, env_seed: int, episodes: int, out: Path, tool: list[str] | None = None
+    policy: Path,
+    steps: int,
+    env_seed: int,
+    episodes: int,
+    out: Path,
+    tool: list[str] | None = None,
+    flags: tuple[str, ...] = (),
 ) -> dict:
     """Coverage and success of the saved policy ``policy`` in gym-pusht (keypoints) with DDIM-``steps``:
     ``lerobot-eval``'s ``episodes`` episodes at ``env_seed`` into ``out``, or the ones already there.
-    ``tool``: the command that takes ``lerobot-eval``'s arguments (default: ``lerobot-eval``)."""
+    ``tool``: the command that takes ``lerobot-eval``'s arguments (default: ``lerobot-eval``);
+    ``flags``: more of its arguments (e.g. ``--policy.refiner_steps=0``)."""
     command = [
         *(tool or [str(Path(sys.executable).parent / "lerobot-eval")]),
         f"--policy.path={policy}",
@@ -148,6 +159,7 @@ def lerobot_eval(
         "--policy.noise_scheduler_type=DDIM",
         f"--policy.num_inference_steps={steps}",
         f"--output_dir={out}",
+        *flags,
     ]
     if not (out / "eval_info.json").is_file():  # else: this very command ran already
         proc = subprocess.run(command, capture_output=True, text=True)

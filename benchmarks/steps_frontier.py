@@ -18,6 +18,9 @@ each sampler:
   the ANN's MACs counted on its U-Net);
 * runs ``lerobot-eval`` with ``--policy.num_inference_steps`` at each env seed.
 
+A hybrid SDP (``refiner_path``) is priced and scored with its float refiner for the checkpoint's
+``refiner_steps``, or ``--refiner-steps`` (0: SDP alone, from the same checkpoint).
+
 The record is written after every evaluation, so a stopped run resumes where it stopped.
 ``plot`` draws coverage and success against energy, one point per (policy, sampler) with its
 mean and range over env seeds, and each family's Pareto front over all its points.
@@ -36,8 +39,9 @@ from benchmarks.common import provenance
 SAMPLERS = ("DDIM-2", "DDIM-4", "DDIM-6", "DDIM-10")
 
 
-def load_policy(path: Path, steps: int):
-    """The saved policy at ``path`` with the sampler ``lerobot_eval`` gives it: DDIM-``steps``."""
+def load_policy(path: Path, steps: int, refiner_steps: int | None = None):
+    """The saved policy at ``path`` with the sampler ``lerobot_eval`` gives it: DDIM-``steps``, and
+    a hybrid SDP's refiner for its last ``refiner_steps`` (None: the checkpoint's)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
@@ -48,6 +52,8 @@ def load_policy(path: Path, steps: int):
     if cls is None:
         raise ValueError(f"{path}: a {config.type!r} policy; this benchmark prices 'sdp' and 'diffusion'")
     config.noise_scheduler_type, config.num_inference_steps = "DDIM", steps
+    if refiner_steps is not None:
+        config.refiner_steps = refiner_steps
     return cls.from_pretrained(path, config=config)
 
 
@@ -55,6 +61,8 @@ def family(policy) -> str:
     config = policy.config
     if config.type == "diffusion":
         return "ANN (LeRobot diffusion)"
+    if policy.refined_timesteps():
+        return "SDP + float refiner"
     return frontier.family(
         {
             "policy": "sdp",
@@ -63,11 +71,13 @@ def family(policy) -> str:
     )
 
 
-def price(path: Path, steps: int, repo_id: str, root: str, samples: int) -> dict:
+def price(
+    path: Path, steps: int, repo_id: str, root: str, samples: int, refiner_steps: int | None = None
+) -> dict:
     """``frontier.denoiser_energy`` of the policy at ``path`` for a chunk of DDIM-``steps``."""
     from lerobot_sdp.energy.cli import load_batches
 
-    policy = load_policy(path, steps)
+    policy = load_policy(path, steps, refiner_steps)
     preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(path))
     batch = load_batches(policy, preprocessor, repo_id, root, 1, samples, seed=0)[0]
     energy = frontier.denoiser_energy(policy, policy.config, batch, steps)
@@ -86,19 +96,23 @@ def evaluate(args) -> None:
             raise SystemExit(
                 f"--policy {spec!r}: give NAME=FOLDER, a folder with a saved policy's config.json"
             )
-        entry = by_name.setdefault(name, {"name": name, "path": path, "samplers": {}})
+        entry = by_name.setdefault(
+            name, {"name": name, "path": path, "refiner_steps": args.refiner_steps, "samplers": {}}
+        )
         if entry not in record["policies"]:
             record["policies"].append(entry)
     for entry in record["policies"]:
         if entry["name"] not in [s.partition("=")[0] for s in args.policy]:
             continue
         path = Path(entry["path"])
+        refiner_steps = entry.get("refiner_steps")
+        flags = () if refiner_steps is None else (f"--policy.refiner_steps={refiner_steps}",)
         for sampler in args.samplers:
             steps = int(sampler.removeprefix("DDIM-"))
             point = entry["samplers"].setdefault(sampler, {})
             if "energy_uJ_per_chunk" not in point:
                 torch.manual_seed(0)
-                point.update(price(path, steps, args.repo_id, args.root, args.energy_samples))
+                point.update(price(path, steps, args.repo_id, args.root, args.energy_samples, refiner_steps))
                 args.record.write_text(json.dumps(record, indent=2, default=str))
             runs = point.setdefault("closed_loop", {})
             for env_seed in args.env_seeds:
@@ -110,7 +124,9 @@ def evaluate(args) -> None:
                     / entry["name"].replace(" ", "_")
                     / f"ddim{steps}_seed{env_seed}"
                 )
-                runs[str(env_seed)] = frontier.lerobot_eval(path, steps, env_seed, args.episodes, out)
+                runs[str(env_seed)] = frontier.lerobot_eval(
+                    path, steps, env_seed, args.episodes, out, flags=flags
+                )
                 print(
                     f"{entry['name']:<32} {sampler:<8} env seed {env_seed}: coverage "
                     f"{runs[str(env_seed)]['coverage']:.3f}, success {runs[str(env_seed)]['success']:.0%}, "
@@ -163,6 +179,12 @@ def main(argv: list[str] | None = None) -> None:
     ev.add_argument("--env-seeds", type=int, nargs="+", default=[1000, 2000, 3000])
     ev.add_argument("--episodes", type=int, default=100, help="episodes per env seed")
     ev.add_argument("--energy-samples", type=int, default=frontier.ENERGY_SAMPLES)
+    ev.add_argument(
+        "--refiner-steps",
+        type=int,
+        default=None,
+        help="a hybrid SDP's refiner steps for these policies (0: SDP alone; default: the checkpoint's)",
+    )
     pl = sub.add_parser("plot", help="coverage and success against energy, each family's front")
     pl.add_argument("records", nargs="+", type=Path)
     pl.add_argument("--output", type=Path, required=True, help="the figure; its .json beside it")

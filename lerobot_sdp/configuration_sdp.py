@@ -114,6 +114,19 @@ class SpikingDiffusionConfig(DiffusionConfig):
             same shape (:func:`lerobot_sdp.teacher.warm_start`). Read only when the policy is built
             from its config, never by ``from_pretrained``: resuming and evaluating do not need it.
             None: SDP's own initialisation. Not in the paper.
+        refiner_path: a LeRobot ``diffusion`` checkpoint that fits as ``teacher_path`` does, with
+            the same ``kernel_size``, ``n_groups``, ``diffusion_step_embed_dim`` and FiLM mode, of
+            any ``down_dims``: its float U-Net denoises the last ``refiner_steps`` denoising steps
+            at inference, where the noise is low and a spike code is coarse; SDP's spiking U-Net
+            does the others. A hybrid, not a spiking network: ``lerobot-sdp-energy`` charges the
+            refiner's MACs. Its weights are copied into the policy (frozen, never trained) and
+            saved in its checkpoint, so the path is read only when a policy is built from its
+            config or loaded from a checkpoint that holds no refiner. State inputs only (the
+            refiner's condition is SDP's). None: no refiner. Not in the paper.
+        refiner_steps: how many of the last denoising steps the refiner takes, fewer than
+            ``num_inference_steps``; 0 samples with SDP alone and keeps the refiner in the policy.
+        refiner_down_dims: the refiner's ``down_dims``, read from ``refiner_path`` when None; saved
+            so that a checkpoint rebuilds its refiner without the path.
     """
 
     # Chi et al.'s Push-T low-dim recipe.
@@ -160,6 +173,9 @@ class SpikingDiffusionConfig(DiffusionConfig):
     teacher_path: str | None = None
     teacher_weight: float = 1.0
     init_from: str | None = None
+    refiner_path: str | None = None
+    refiner_steps: int = 2
+    refiner_down_dims: tuple[int, ...] | None = None
 
     def __post_init__(self):
         try:
@@ -220,6 +236,7 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`teacher_weight` must be a finite number > 0, got {self.teacher_weight}.")
         if self.threshold_lr is not None and not self.threshold_lr >= 0.0:
             raise ValueError(f"`threshold_lr` must be >= 0 or None, got {self.threshold_lr}.")
+        self._check_refiner_fields()
         for dim in self.down_dims:
             if dim % self.n_groups != 0:
                 raise ValueError(
@@ -231,6 +248,31 @@ class SpikingDiffusionConfig(DiffusionConfig):
                 f"`n_action_steps` must be <= horizon - n_obs_steps + 1 = {self.horizon - self.n_obs_steps + 1}, "
                 f"got {self.n_action_steps}."
             )
+
+    @property
+    def has_refiner(self) -> bool:
+        return self.refiner_path is not None or self.refiner_down_dims is not None
+
+    def _check_refiner_fields(self) -> None:
+        steps = self.refiner_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ValueError(f"`refiner_steps` must be an integer >= 0, got {steps!r}.")
+        sampler_steps = self.num_inference_steps or self.num_train_timesteps
+        if self.has_refiner and steps >= sampler_steps:
+            raise ValueError(
+                f"`refiner_steps`={steps} leaves no denoising step to SDP: it must be fewer than "
+                f"num_inference_steps={sampler_steps}."
+            )
+        dims = self.refiner_down_dims
+        if dims is not None:
+            dims = self.refiner_down_dims = tuple(dims)
+            if not dims or any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in dims):
+                raise ValueError(f"`refiner_down_dims` must be None or integers >= 1, got {dims}.")
+            if any(d % self.n_groups for d in dims):
+                raise ValueError(
+                    f"every entry of `refiner_down_dims` must be divisible by `n_groups`={self.n_groups} "
+                    f"(GroupNorm), got {dims}."
+                )
 
     def _check_diffusion_fields(self) -> None:
         """The ``DiffusionConfig`` fields SDP uses, checked here: LeRobot checks few of them, and a
@@ -283,5 +325,10 @@ class SpikingDiffusionConfig(DiffusionConfig):
             raise ValueError(
                 f"SDP needs at least one image feature (`observation.image*`) or `{OBS_ENV_STATE}`; "
                 f"the inputs are {present}."
+            )
+        if self.has_refiner and self.image_features:
+            raise ValueError(
+                "`refiner_path` takes state inputs only: with cameras, SDP's condition comes from its own "
+                f"image encoder, which the refiner was not trained on (image features: {sorted(self.image_features)})."
             )
         super().validate_features()

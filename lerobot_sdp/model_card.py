@@ -46,6 +46,7 @@ With it installed, LeRobot finds it by itself (`--policy.path=...`, `--policy.ty
 | Threshold stagger / norm over time / condition skip | {{ sdp.levers }} |
 | Horizon / executed actions / observation steps | {{ sdp.horizon }} / {{ sdp.n_action_steps }} / {{ sdp.n_obs_steps }} |
 | Sampler at inference | {{ sdp.sampler }} |
+| Float refiner (a hybrid) | {{ sdp.refiner }} |
 {% if energy %}
 **Energy per action chunk** (`lerobot-sdp-energy`, {{ energy.preset }}, 45 nm arithmetic only, \
 {{ energy.steps }} denoising steps, {{ energy.n_samples }} samples): \
@@ -116,6 +117,11 @@ def sdp_context(config, env=None) -> dict:
         "n_action_steps": config.n_action_steps,
         "n_obs_steps": config.n_obs_steps,
         "sampler": f"{config.noise_scheduler_type}, {steps} denoising steps",
+        "refiner": (
+            f"LeRobot's U-Net `{tuple(config.refiner_down_dims)}` for the last {config.refiner_steps} steps"
+            if config.refiner_down_dims is not None and config.refiner_steps
+            else "none"
+        ),
     }
 
 

@@ -9,6 +9,9 @@ DDIM noise scheduler, loss, sampling loop, observation and action queues. What S
   adds the spike budget (``spike_rate_weight``) and the ANN teacher's term
   (``teacher_path``, :mod:`lerobot_sdp.teacher`) to the loss;
 * a new policy may start from an ANN checkpoint's weights (``init_from``);
+* a hybrid: a frozen float U-Net from an ANN checkpoint (``refiner_path``, any width) may denoise
+  the last ``refiner_steps`` steps of every chunk, where the noise is low (``diffusion.refiner``,
+  saved in the checkpoint);
 * ``get_optim_params`` puts the LCMT parameters in their own optimizer group
   (``threshold_lr``, no weight decay);
 * observations that are missing, empty, of the wrong shape or dtype, or hold NaN or inf, and
@@ -33,16 +36,30 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES
 from lerobot.utils.device_utils import resolve_safetensors_device
 from safetensors import SafetensorError
 from safetensors.torch import load_model as load_model_as_safetensor
-from torch import Tensor
+from torch import Tensor, nn
 
 from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 from lerobot_sdp.model_card import make_model_card
 from lerobot_sdp.processor_sdp import check_saved_normalizer
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
-from lerobot_sdp.teacher import load_teacher, warm_start
+from lerobot_sdp.teacher import build_refiner, load_refiner, load_teacher, warm_start
 
 # Set while from_pretrained builds the policy: the checkpoint's weights replace any warm start.
 _LOADING_CHECKPOINT = ContextVar("sdp_loading_checkpoint", default=False)
+
+
+class RefinedDenoiser(nn.Module):
+    """The denoiser of a hybrid chunk: the refiner at the diffusion timesteps in ``refined``, the
+    spiking U-Net at the others. Installed as ``diffusion.unet`` while one chunk is sampled."""
+
+    def __init__(self, unet: nn.Module, refiner: nn.Module, refined: set[int]):
+        super().__init__()
+        self.unet, self.refiner, self.refined = unet, refiner, refined
+
+    def forward(self, x: Tensor, timestep: Tensor, global_cond: Tensor | None = None) -> Tensor:
+        # LeRobot's sampling loop gives every chunk of the batch the same timestep
+        denoiser = self.refiner if int(timestep.flatten()[0]) in self.refined else self.unet
+        return denoiser(x, timestep, global_cond=global_cond)
 
 
 class SpikingDiffusionPolicy(DiffusionPolicy):
@@ -73,14 +90,52 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         self.diffusion.unet = unet
         if config.init_from is not None and not _LOADING_CHECKPOINT.get():
             warm_start(self, config.init_from)
+        self.refiner_from_path = False
+        if config.has_refiner:
+            self.diffusion.refiner = self._make_refiner(unet.global_cond_dim)
         if config.compile_model:
             # Module.compile compiles in place: unlike torch.compile(unet), it adds no
             # `_orig_mod.` prefix to the state dict, so checkpoints load across compile settings.
             unet.compile(mode=config.compile_mode)
 
+    def _make_refiner(self, global_cond_dim: int) -> nn.Module:
+        """The refiner's U-Net: read from ``refiner_path`` for a new policy, or for a checkpoint
+        whose config does not know the refiner's widths; otherwise built empty for the
+        checkpoint's weights (then ``refiner_path`` is not read: it may be gone)."""
+        config = self.config
+        if _LOADING_CHECKPOINT.get() and config.refiner_down_dims is not None:
+            return build_refiner(config, global_cond_dim)
+        if config.refiner_path is None:
+            raise ValueError(
+                f"`refiner_down_dims`={config.refiner_down_dims} is set but `refiner_path` is not: a new "
+                "policy takes its refiner's weights from `refiner_path` (a LeRobot diffusion checkpoint)."
+            )
+        refiner, config.refiner_down_dims = load_refiner(config)
+        self.refiner_from_path = True
+        return refiner
+
     @property
     def spiking_unet(self) -> SpikingConditionalUnet1d:
         return self.diffusion.unet
+
+    @property
+    def refiner(self) -> nn.Module | None:
+        """The float U-Net of the last ``refiner_steps`` denoising steps, or None (SDP alone)."""
+        return getattr(self.diffusion, "refiner", None)
+
+    def refined_timesteps(self) -> set[int]:
+        """The diffusion timesteps of the sampler's last ``refiner_steps`` denoising steps."""
+        if self.refiner is None or self.config.refiner_steps == 0:
+            return set()
+        steps, k = self.diffusion.num_inference_steps, self.config.refiner_steps
+        if k >= steps:
+            raise ValueError(
+                f"`refiner_steps`={k} leaves no denoising step to SDP with num_inference_steps={steps}; "
+                "lower refiner_steps (0: SDP alone)."
+            )
+        scheduler = self.diffusion.noise_scheduler
+        scheduler.set_timesteps(steps)  # as the sampling loop will
+        return {int(t) for t in scheduler.timesteps[len(scheduler.timesteps) - k :]}
 
     def get_optim_params(self) -> list[dict]:
         """Two parameter groups: the network's weights, and the LCMT threshold parameters m.
@@ -90,7 +145,7 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         """
         thresholds = [lif.m for _, lif in self.spiking_unet.lif_nodes() if lif.threshold_mode == "lcmt"]
         ids = {id(p) for p in thresholds}
-        weights = [p for p in self.diffusion.parameters() if id(p) not in ids]
+        weights = [p for p in self.diffusion.parameters() if id(p) not in ids and p.requires_grad]
         groups = [{"params": weights}]
         if thresholds:
             lr = self.config.optimizer_lr if self.config.threshold_lr is None else self.config.threshold_lr
@@ -173,7 +228,14 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         # from select_action the history is in the queues; called directly, it is in the batch
         self._check_observation(batch, history=not any(self._queues.values()))
-        actions = super().predict_action_chunk(batch, noise=noise)
+        refined = self.refined_timesteps()
+        unet = self.diffusion.unet
+        if refined:
+            self.diffusion.unet = RefinedDenoiser(unet, self.refiner, refined)
+        try:
+            actions = super().predict_action_chunk(batch, noise=noise)
+        finally:
+            self.diffusion.unet = unet
         if not torch.isfinite(actions).all():
             raise FloatingPointError(
                 "SDP generated a non-finite action chunk (NaN or inf); refusing to return it. "
@@ -336,6 +398,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
             raise ValueError(
                 f"weights in {model_file} do not fit the configured SDP architecture: {e}"
             ) from e
+        if getattr(model, "refiner_from_path", False):  # read from refiner_path, not in this file
+            missing = [k for k in missing if not k.startswith("diffusion.refiner.")]
         if missing or unexpected:
             hint = ""
             if any(".cond_encoder." in key for key in unexpected):  # LeRobot's DiffusionConditionalUnet1d

@@ -1,4 +1,4 @@
-"""A LeRobot ``diffusion`` checkpoint (an ANN) as SDP's teacher and as its warm start.
+"""A LeRobot ``diffusion`` checkpoint (an ANN) as SDP's teacher, its warm start and its refiner.
 
 With ``teacher_path`` set, every training step also runs the teacher's U-Net on the student's
 own noisy action chunk, diffusion timestep and observation, and adds
@@ -18,15 +18,21 @@ temporal encoding block; its last 1x1 conv seeds the decoding block's. What has 
 (the first residual block's first conv, the GroupNorms after the residual and the down- and
 upsampling convs, the LIF thresholds, the decoder's timestep weights and condition skip) keeps
 its own initialisation.
+
+With ``refiner_path`` set, that checkpoint's U-Net, of any width, becomes a frozen part of the
+policy (:func:`load_refiner`, :func:`build_refiner`) that denoises the last ``refiner_steps``
+steps of every chunk (:class:`~lerobot_sdp.modeling_sdp.SpikingDiffusionPolicy`). Besides the
+teacher's checks, it must share the U-Net fields that shape its condition (:data:`REFINER_FIELDS`).
 """
 
+import copy
 import logging
 import re
 
 import torch
 from huggingface_hub.errors import HFValidationError
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d, DiffusionPolicy
 
 # Fields whose values must agree for the teacher's output to be a target for the student's.
 MATCHING_FIELDS = (
@@ -43,7 +49,12 @@ MATCHING_FIELDS = (
 WHY_IT_MUST_FIT = {
     "teacher_path": "so its output is no target for SDP's",
     "init_from": "so its weights were trained for another task",
+    "refiner_path": "so its U-Net cannot finish SDP's chunks",
 }
+
+# U-Net fields a refiner must share with SDP besides MATCHING_FIELDS: they shape the condition
+# (diffusion-step embedding and FiLM) that the refiner reads from SDP's sampling loop.
+REFINER_FIELDS = ("kernel_size", "n_groups", "diffusion_step_embed_dim", "use_film_scale_modulation")
 
 
 def teacher_mismatches(student, teacher) -> list[str]:
@@ -163,3 +174,34 @@ def warm_start(policy, path: str) -> list[str]:
         f"init_from {path}: {len(copies)} tensors copied; SDP's own init kept for the LIF thresholds and {kept}"
     )
     return sorted(copies)
+
+
+def load_refiner(config) -> tuple[DiffusionConditionalUnet1d, tuple[int, ...]]:
+    """The frozen U-Net of the ``diffusion`` checkpoint at ``config.refiner_path`` and its
+    ``down_dims``, checked against the SDP ``config`` (as a teacher is, and on
+    :data:`REFINER_FIELDS` and ``refiner_down_dims`` when that is set)."""
+    ann = load_ann(config.refiner_path, config, torch.device("cpu"), field="refiner_path")
+    problems = [
+        f"{name}: refiner {getattr(ann.config, name)!r}, SDP {getattr(config, name)!r}"
+        for name in REFINER_FIELDS
+        if getattr(ann.config, name) != getattr(config, name)
+    ]
+    dims = tuple(ann.config.down_dims)
+    if config.refiner_down_dims is not None and dims != tuple(config.refiner_down_dims):
+        problems.append(
+            f"down_dims: refiner {dims}, SDP's refiner_down_dims {tuple(config.refiner_down_dims)}"
+        )
+    if problems:
+        raise ValueError(
+            f"`refiner_path` {config.refiner_path!r} does not fit this SDP, {WHY_IT_MUST_FIT['refiner_path']}:\n  "
+            + "\n  ".join(problems)
+        )
+    return ann.diffusion.unet, dims
+
+
+def build_refiner(config, global_cond_dim: int) -> DiffusionConditionalUnet1d:
+    """LeRobot's U-Net at ``config.refiner_down_dims`` and SDP's other U-Net fields, frozen; its
+    weights come from a checkpoint."""
+    refiner_config = copy.copy(config)
+    refiner_config.down_dims = tuple(config.refiner_down_dims)
+    return DiffusionConditionalUnet1d(refiner_config, global_cond_dim=global_cond_dim).requires_grad_(False)

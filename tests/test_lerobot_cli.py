@@ -1,5 +1,6 @@
 """End to end through LeRobot's own tools, in subprocesses: lerobot-train, --resume, lerobot-eval, Hub ids."""
 
+import hashlib
 import json
 import os
 import subprocess
@@ -187,7 +188,80 @@ def test_lerobot_train_warm_starts_from_an_ann_and_resumes_without_it(trained):
     assert (out / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors").is_file()
 
 
-def _eval(policy_path, out_dir, env_extra=None, obs_type="environment_state_agent_pos"):
+def test_a_hybrid_trains_evaluates_and_is_priced_without_its_refiners_folder(trained):
+    """``--policy.refiner_path`` at training puts the ANN's U-Net in the checkpoint; at evaluation
+    it gives a trained SDP one; ``lerobot-sdp-energy`` charges the refiner's step."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    from lerobot_sdp import SpikingDiffusionConfig
+
+    from .conftest import ACTION_FEATURES, PUSHT_FEATURES
+
+    tmp, data, plain, _ = trained
+    refiner = tmp / "refiner"
+    DiffusionPolicy(
+        DiffusionConfig(
+            input_features=dict(PUSHT_FEATURES),
+            output_features=dict(ACTION_FEATURES),
+            down_dims=(8, 16, 32),
+            diffusion_step_embed_dim=16,
+            horizon=16,
+            n_action_steps=8,
+            prediction_type="sample",
+            normalization_mapping=dict(SpikingDiffusionConfig().normalization_mapping),
+            pretrained_backbone_weights=None,
+            device="cpu",
+        )
+    ).save_pretrained(refiner)
+    plain_sdp = plain / "checkpoints" / "000004" / "pretrained_model"
+    alone = _eval(plain_sdp, tmp / "eval_alone")
+    attached = _eval(
+        plain_sdp, tmp / "eval_attached", f"--policy.refiner_path={refiner}", "--policy.refiner_steps=1"
+    )
+    videos = [
+        [hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in info["overall"]["video_paths"]]
+        for info in (alone, attached)
+    ]
+    assert all(a != b for a, b in zip(*videos, strict=True))  # the refiner moved the agent
+    out = tmp / "hybrid"
+    _run(
+        "lerobot-train",
+        "--policy.type=sdp",
+        "--dataset.repo_id=local/tiny_pusht",
+        f"--dataset.root={data}",
+        "--env.type=pusht",
+        "--env.obs_type=environment_state_agent_pos",
+        *TINY_POLICY,
+        f"--policy.refiner_path={refiner}",
+        "--policy.refiner_steps=1",
+        *TWO_STEPS,
+        f"--output_dir={out}",
+    )
+    hybrid = out / "checkpoints" / "000002" / "pretrained_model"
+    weights = load_file(hybrid / "model.safetensors")
+    ann = load_file(refiner / "model.safetensors")
+    for key, value in ann.items():  # copied, and not trained
+        assert torch.equal(weights[key.replace("diffusion.unet.", "diffusion.refiner.")], value), key
+    assert json.loads((hybrid / "config.json").read_text())["refiner_down_dims"] == [8, 16, 32]
+    (refiner / "model.safetensors").unlink()  # gone: evaluating and pricing must not need it
+    _eval(hybrid, tmp / "eval_hybrid")
+    report_dir = tmp / "energy_hybrid"
+    log = _run(
+        "lerobot-sdp-energy",
+        f"--policy.path={hybrid}",
+        "--dataset.repo_id=local/tiny_pusht",
+        f"--dataset.root={data}",
+        "--n-batches=1",
+        "--batch-size=4",
+        f"--output-dir={report_dir}",
+    )
+    assert "the float refiner takes the last 1 of the 2 steps" in log
+    chunk = json.loads((report_dir / "energy.json").read_text())["totals"]["per_action_chunk"]
+    assert chunk["refiner_steps"] == 1 and chunk["refiner_uJ"] > 0
+
+
+def _eval(policy_path, out_dir, *flags, env_extra=None, obs_type="environment_state_agent_pos"):
     _run(
         "lerobot-eval",
         f"--policy.path={policy_path}",
@@ -198,6 +272,7 @@ def _eval(policy_path, out_dir, env_extra=None, obs_type="environment_state_agen
         "--eval.use_async_envs=false",
         "--policy.device=cpu",
         f"--output_dir={out_dir}",
+        *flags,
         env_extra=env_extra,
     )
     info = json.loads((out_dir / "eval_info.json").read_text())
@@ -210,8 +285,6 @@ def _eval(policy_path, out_dir, env_extra=None, obs_type="environment_state_agen
 def test_lerobot_eval_rolls_out_in_gym_pusht(trained):
     """The policy's actions drive the env: two checkpoints give other agent paths (the rendered
     episode videos differ) under the same env seeds; a rollout that ignored them would not."""
-    import hashlib
-
     tmp, _, out, _ = trained
     videos = {}
     for step in ("000002", "000004"):

@@ -12,6 +12,9 @@ Counts are per sample and per denoising step; a chunk is ``num_inference_steps``
 one pass of the condition's observation columns (the FiLM linears and the condition skip; the
 ANN's FiLM encoders priced the same way), plus, for image policies, one pass of the observation
 encoder (the same float ANN for SDP and the ANN baseline, so it is reported as its own share).
+A hybrid policy's float refiner (``refiner_path``) takes the last ``refiner_steps`` steps of
+SDP's chunk: those steps are charged its MACs (every layer of its U-Net, its FiLM maps included)
+instead of SDP's operations.
 """
 
 import math
@@ -45,6 +48,8 @@ class EnergyReport:
     condition_macs_per_chunk: float = 0.0  # SDP's observation terms of the condition maps
     ann_condition_macs_per_chunk: float = 0.0  # the same for the ANN twin
     thresholds: dict[str, list[float]] = field(default_factory=dict)
+    refiner_steps: int = 0  # of the num_inference_steps, taken by a float refiner
+    refiner_macs_per_chunk: float = 0.0
 
     @property
     def sops(self) -> float:
@@ -64,8 +69,9 @@ class EnergyReport:
         e_enc = self.e_mac_pj * self.encoder_macs_per_chunk * 1e-6
         e_cond_snn = self.e_mac_pj * self.condition_macs_per_chunk * 1e-6
         e_cond_ann = self.e_mac_pj * self.ann_condition_macs_per_chunk * 1e-6
+        e_refiner = self.e_mac_pj * self.refiner_macs_per_chunk * 1e-6
         steps = self.num_inference_steps
-        chunk_snn = steps * e_snn + e_enc + e_cond_snn
+        chunk_snn = (steps - self.refiner_steps) * e_snn + e_refiner + e_enc + e_cond_snn
         chunk_ann = steps * e_ann + e_enc + e_cond_ann
         spike_rows = [r for r in self.snn_layers if r.kind == "spike"]
         dense_spike_macs = sum(r.macs for r in spike_rows)
@@ -80,7 +86,9 @@ class EnergyReport:
             },
             "per_action_chunk": {
                 "num_inference_steps": steps,
+                "refiner_steps": self.refiner_steps,
                 "energy_snn_uJ": chunk_snn,
+                "refiner_uJ": e_refiner,
                 "energy_ann_uJ": chunk_ann,
                 "observation_encoder_uJ": e_enc,
                 "observation_encoder_share_of_snn_pct": 100.0 * e_enc / chunk_snn,
@@ -133,6 +141,12 @@ class EnergyReport:
             f"condition once per chunk: SNN {chunk['condition_snn_uJ']:.3g} uJ, ANN {chunk['condition_ann_uJ']:.3g} uJ)",
             f"MAC-weighted mean input firing rate {t['mean_firing_rate']:.3f} over {self.n_samples} samples",
         ]
+        if self.refiner_steps:
+            lines.insert(
+                -1,
+                f"hybrid: the float refiner takes the last {self.refiner_steps} of the {chunk['num_inference_steps']} "
+                f"steps, {chunk['refiner_uJ']:.4g} uJ of the SNN chunk ({self.refiner_macs_per_chunk:.4g} MACs)",
+            )
         return "\n".join(lines)
 
 
@@ -177,6 +191,8 @@ def measure_energy(
     )
     encoder = getattr(policy.diffusion, "rgb_encoder", None)
     encoder_counter = OperationCounter(encoder, spike_layers=set()) if encoder is not None else None
+    refined = policy.refined_timesteps()
+    refiner_counter = OperationCounter(policy.refiner, spike_layers=set()) if refined else None
     batches = list(batches)
     if not batches:
         raise ValueError("measure_energy needs at least one batch of observations; got none.")
@@ -187,7 +203,12 @@ def measure_energy(
         counter.batch_size = args[0].shape[0]
         bar.update(1)
 
-    handle = unet.register_forward_pre_hook(track)
+    def step(module, args):  # a pre-hook's return value would replace the call's arguments
+        bar.update(1)
+
+    handles = [unet.register_forward_pre_hook(track)]
+    if refined:
+        handles.append(policy.refiner.register_forward_pre_hook(step))
     n_samples = 0
     try:
         for batch in batches:
@@ -195,13 +216,18 @@ def measure_energy(
             policy.predict_action_chunk(batch)
             n_samples += next(v for k, v in batch.items() if k.startswith("observation.")).shape[0]
     finally:
-        handle.remove()
+        for handle in handles:
+            handle.remove()
         counter.remove()
         bar.close()
-    encoder_macs = 0.0
-    if encoder_counter is not None:  # batch_size stays 1, so rows hold whole-call sums
+    # batch_size stays 1 in these counters, so their rows hold sums over every call and sample
+    encoder_macs = refiner_macs = 0.0
+    if encoder_counter is not None:
         encoder_counter.remove()
         encoder_macs = sum(r.macs for r in encoder_counter.rows.values()) / n_samples
+    if refiner_counter is not None:
+        refiner_counter.remove()
+        refiner_macs = sum(r.macs for r in refiner_counter.rows.values()) / n_samples
     ann_layers, ann_condition_macs = count_ann_twin(config, unet.global_cond_dim)
     return EnergyReport(
         preset=preset if (e_ac_pj, e_mac_pj) == (None, None) else f"{preset} (overridden)",
@@ -216,4 +242,6 @@ def measure_energy(
         condition_macs_per_chunk=float(unet.observation_condition_macs()),
         ann_condition_macs_per_chunk=ann_condition_macs,
         thresholds={name: lif.threshold.detach().cpu().tolist() for name, lif in unet.lif_nodes()},
+        refiner_steps=len(refined),
+        refiner_macs_per_chunk=refiner_macs,
     )
