@@ -6,9 +6,12 @@
 Five stages, each a LeRobot tool or this package's, each skipped when its result is already there:
 
 1. ``lerobot-train`` the ANN: LeRobot's ``diffusion`` policy with SDP's recipe (``--config_path``)
-   for every field the two share, so it fits as SDP's teacher and warm start;
+   for every field the two share, so it fits as SDP's teacher and warm start; with
+   ``--refiner_down_dims``, also the same ANN at those widths (``refiner/``);
 2. ``lerobot-train`` SDP from the ANN's weights (``init_from``), with the ANN as its teacher
-   (``teacher_path``) and a spike budget (``spike_rate_weight``, ``spike_rate_target``);
+   (``teacher_path``) and a spike budget (``spike_rate_weight``, ``spike_rate_target``); with
+   ``--refiner_down_dims``, the narrower ANN as its float refiner for the last ``refiner_steps``
+   denoising steps (``refiner_path``: a hybrid);
 3. ``lerobot-eval`` both, with their own sampler (DDIM-10 by default);
 4. ``lerobot-sdp-energy`` on SDP, which also prices the ANN U-Net of the same widths;
 5. one comparison table (``comparison.md``, ``comparison.json``) and figure (``comparison.png``).
@@ -316,6 +319,11 @@ def compare(out: Path) -> dict:
     }
     (out / "comparison.json").write_text(json.dumps(result, indent=2))
     names = {"ann": "ANN (LeRobot `diffusion`)", "sdp": "SDP (warm start, ANN teacher, spike budget)"}
+    sdp_config = json.loads((finished_checkpoint(out / "sdp") / "config.json").read_text())
+    if sdp_config.get("refiner_down_dims") and sdp_config.get("refiner_steps"):
+        names["sdp"] += (
+            f" + ANN {tuple(sdp_config['refiner_down_dims'])} for the last {sdp_config['refiner_steps']} steps"
+        )
     lines = [
         f"| policy | U-Net | sampler | coverage | success | energy / chunk ({energy['preset']}) | training |",
         "|---|---|---|---|---|---|---|",
@@ -386,7 +394,20 @@ def parse_args(argv: list[str] | None):
     parser.add_argument("--seed", type=int, default=1000, help="training seed of both policies")
     parser.add_argument("--eval_seed", type=int, default=1000, help="lerobot-eval's env seed")
     parser.add_argument("--eval_episodes", type=int, default=None, help="default: the budget's (cpu: 50)")
+    parser.add_argument(
+        "--refiner_down_dims",
+        default=None,
+        help="e.g. [32,64,128]: also train the ANN at these widths, SDP's float refiner for its last steps",
+    )
     args, extra = parser.parse_known_args(argv)
+    if args.refiner_down_dims is not None:
+        try:
+            dims = json.loads(args.refiner_down_dims)
+        except ValueError:
+            dims = None
+        if not (isinstance(dims, list) and dims and all(type(d) is int and d > 0 for d in dims)):
+            parser.error(f"--refiner_down_dims {args.refiner_down_dims}: give the widths as [32,64,128]")
+        args.refiner_down_dims = json.dumps(dims).replace(" ", "")
     if args.config_path is None:
         found = find_default_config()
         if found is None:
@@ -430,7 +451,12 @@ def run(argv: list[str] | None = None) -> dict:
     recipe.train("ann", out / "ann_recipe.json", routes["ann"], "[1/5]")
     ann = finished_checkpoint(out / "ann")
     sdp_flags = [f"--policy.{k}={v}" for k, v in SDP_RECIPE.items()]
-    sdp_flags += [f"--policy.init_from={ann}", f"--policy.teacher_path={ann}", *routes["sdp"]]
+    sdp_flags += [f"--policy.init_from={ann}", f"--policy.teacher_path={ann}"]
+    if args.refiner_down_dims is not None:
+        widths = [*routes["ann"], f"--policy.down_dims={args.refiner_down_dims}"]
+        recipe.train("refiner", out / "ann_recipe.json", widths, "[1/5]")
+        sdp_flags.append(f"--policy.refiner_path={finished_checkpoint(out / 'refiner')}")
+    sdp_flags += routes["sdp"]
     recipe.train("sdp", Path(args.config_path), sdp_flags, "[2/5]")
     for policy in POLICIES:
         recipe.evaluate(policy, "[3/5]")

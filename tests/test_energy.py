@@ -236,7 +236,7 @@ def test_presets_and_override():
 def test_figures_and_json(tmp_path):
     report = measure_energy(_policy(), _obs_batches(1), progress=False)
     paths = save_figures(report, tmp_path)
-    assert [p.name for p in paths] == ["firing_rates.png", "thresholds.png", "energy.png"]
+    assert [p.name for p in paths] == ["firing_rates.png", "thresholds.png", "energy.png", "whole_policy.png"]
     assert all(p.stat().st_size > 5000 for p in paths)
     data = json.loads(json.dumps(report.to_dict()))
     for part in ("per_denoising_step", "per_action_chunk"):
@@ -269,6 +269,24 @@ def test_image_encoder_share_is_resnet18s_macs():
         2 * report.totals()["per_denoising_step"]["energy_snn_uJ"] + e_enc + chunk["condition_snn_uJ"]
     )
     assert chunk["reduction_pct"] < report.totals()["per_denoising_step"]["reduction_pct"]
+    # the whole policy at fp32 and int8: the parts add up to the chunk, each at its own pricing
+    whole = report.whole_policy()
+    assert list(whole) == ["fp32-45nm", "int8-45nm"]
+    assert whole["fp32-45nm"]["SDP"]["total"] == pytest.approx(chunk["energy_snn_uJ"])
+    assert whole["fp32-45nm"]["ANN"]["total"] == pytest.approx(chunk["energy_ann_uJ"])
+    int8_ac, int8_mac = ENERGY_PRESETS_PJ["int8-45nm"]
+    sdp8, ann8 = whole["int8-45nm"]["SDP"], whole["int8-45nm"]["ANN"]
+    assert (
+        sdp8["observation encoder"]
+        == ann8["observation encoder"]
+        == pytest.approx(int8_mac * report.encoder_macs_per_chunk * 1e-6)
+    )
+    step8 = (int8_ac * report.sops + int8_mac * report.snn_float_macs) * 1e-6
+    assert sdp8["denoiser"] == pytest.approx(2 * step8)
+    assert ann8["denoiser"] == pytest.approx(2 * int8_mac * report.ann_macs * 1e-6)
+    assert sdp8["total"] == pytest.approx(sum(v for k, v in sdp8.items() if k != "total"))
+    assert "observation encoder" in report.table() and "int8-45nm SDP" in report.table()
+    assert report.to_dict()["whole_policy_per_chunk_uJ"] == whole
 
 
 def test_the_condition_skip_is_counted_once_per_chunk():

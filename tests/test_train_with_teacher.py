@@ -31,7 +31,7 @@ TINY = [
 ]
 
 
-def _recipe(data: Path, out: Path) -> str:
+def _recipe(data: Path, out: Path, *extra: str) -> str:
     command = [
         str(BIN / "lerobot-sdp-train-with-teacher"),
         "--dataset.repo_id=local/tiny",
@@ -39,6 +39,7 @@ def _recipe(data: Path, out: Path) -> str:
         f"--output_dir={out}",
         f"--config_path={CONFIG}",
         *TINY,
+        *extra,
     ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     proc = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
@@ -48,9 +49,11 @@ def _recipe(data: Path, out: Path) -> str:
 
 @pytest.mark.slow
 def test_one_command_trains_both_evaluates_both_and_resumes(tmp_path):
+    """With the hybrid's refiner too (``--refiner_down_dims``), so one run covers every stage."""
     data = make_tiny_pusht_dataset(tmp_path / "tiny")
     out = tmp_path / "recipe"
-    log = _recipe(data, out)
+    hybrid = ["--refiner_down_dims=[8, 16, 32]", "--sdp.refiner_steps=1"]
+    log = _recipe(data, out, *hybrid)
     result = json.loads((out / "comparison.json").read_text())
     ann, sdp = result["policies"]["ann"], result["policies"]["sdp"]
     for row in (ann, sdp):
@@ -59,7 +62,7 @@ def test_one_command_trains_both_evaluates_both_and_resumes(tmp_path):
     assert "lerobot-sdp-train-with-teacher" in result["provenance"]["command"]
     assert (out / "comparison.png").read_bytes()[:4] == b"\x89PNG"
     assert (
-        "| SDP (warm start, ANN teacher, spike budget) | (16, 32, 64) | DDIM-2 |"
+        "| SDP (warm start, ANN teacher, spike budget) + ANN (8, 16, 32) for the last 1 steps | (16, 32, 64) | DDIM-2 |"
         in (out / "comparison.md").read_text()
     )
     # SDP was trained by lerobot-train from the ANN that lerobot-train trained first
@@ -69,6 +72,12 @@ def test_one_command_trains_both_evaluates_both_and_resumes(tmp_path):
         (out / "sdp" / "checkpoints" / "000004" / "pretrained_model" / "config.json").read_text()
     )
     assert sdp_config["init_from"] == sdp_config["teacher_path"] == str(ann_ckpt)
+    refiner_ckpt = out / "refiner" / "checkpoints" / "last" / "pretrained_model"
+    refiner_config = json.loads((refiner_ckpt / "config.json").read_text())
+    assert (refiner_config["type"], refiner_config["down_dims"]) == ("diffusion", [8, 16, 32])
+    assert sdp_config["refiner_path"] == str(refiner_ckpt) and sdp_config["refiner_down_dims"] == [8, 16, 32]
+    energy = json.loads((out / "sdp.energy" / "energy.json").read_text())["totals"]["per_action_chunk"]
+    assert energy["refiner_steps"] == 1 and energy["refiner_uJ"] > 0
     assert (sdp_config["spike_rate_weight"], sdp_config["spike_rate_target"]) == (0.5, 0.13)
     assert "teacher_loss:" in (out / "sdp.log").read_text()
 
@@ -79,8 +88,8 @@ def test_one_command_trains_both_evaluates_both_and_resumes(tmp_path):
     (checkpoints / "last").symlink_to("000002")
     for path in (checkpoints / "000004", out / "sdp.eval", out / "sdp.energy"):
         subprocess.run(["rm", "-rf", str(path)], check=True)
-    log = _recipe(data, out)
-    assert "[1/5] ann: trained" in log and "(skipped)" in log
+    log = _recipe(data, out, *hybrid)
+    assert "[1/5] ann: trained" in log and "[1/5] refiner: trained" in log and "(skipped)" in log
     assert "[2/5] sdp: resuming lerobot-train from 000002" in log
     assert "[3/5] ann: evaluated" in log and "[3/5] sdp: lerobot-eval" in log
     assert (checkpoints / "000004" / "pretrained_model" / "model.safetensors").is_file()
@@ -140,3 +149,6 @@ def test_a_dataset_root_that_is_not_there_is_named_before_anything_runs(tmp_path
     with pytest.raises(SystemExit):
         main(["--dataset.repo_id=local/x", "--steps", "10"])
     assert "take the form --name=value" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--dataset.repo_id=local/x", "--refiner_down_dims=32,64"])
+    assert "--refiner_down_dims 32,64: give the widths as [32,64,128]" in capsys.readouterr().err

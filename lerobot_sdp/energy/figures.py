@@ -1,4 +1,5 @@
-"""The energy report's figures: firing rate and threshold spread per layer (Fig. 5-6), ANN against SNN (Fig. 9)."""
+"""The energy report's figures: firing rate and threshold spread per layer (Fig. 5-6), ANN against
+SNN (Fig. 9), and where the whole policy's energy per chunk goes."""
 
 from pathlib import Path
 
@@ -10,7 +11,8 @@ def _short(name: str) -> str:
 
 
 def save_figures(report: EnergyReport, out_dir: Path) -> list[Path]:
-    """Firing rate per layer, threshold distribution per layer (Fig. 5-6), ANN vs SNN (Fig. 9)."""
+    """Firing rate per layer, threshold distribution per layer (Fig. 5-6), ANN vs SNN (Fig. 9), and
+    the whole policy's chunk (encoder, denoiser, refiner, condition) at fp32 and int8."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -65,6 +67,30 @@ def save_figures(report: EnergyReport, out_dir: Path) -> list[Path]:
     ax2.set_title(f"(b) Energy, {report.preset}: -{step['reduction_pct']:.1f}%")
     fig.tight_layout()
     paths.append(out_dir / "energy.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    whole = report.whole_policy()
+    parts = {"observation encoder": "tab:green", "denoiser": "tab:orange", "refiner": "tab:purple"}
+    parts["condition"] = "tab:blue"
+    fig, axes = plt.subplots(1, len(whole), figsize=(4.5 * len(whole), 4))
+    for ax, (preset, policies) in zip(axes, whole.items(), strict=True):
+        for i, uj in enumerate(policies.values()):
+            bottom = 0.0
+            for part, color in parts.items():
+                ax.bar(i, uj[part], 0.6, bottom=bottom, color=color, label=part if i == 0 else None)
+                bottom += uj[part]
+            ax.text(i, bottom, f"{uj['total']:.3g} uJ", ha="center", va="bottom", fontsize=9)
+        ax.set_xticks(range(len(policies)), list(policies))
+        ax.set_ylim(0, 1.15 * max(p["total"] for p in policies.values()))
+        ax.set_ylabel("uJ per action chunk")
+        ax.set_title(f"{preset}, {report.num_inference_steps} denoising steps")
+    axes[0].legend(fontsize=8, loc="upper left")
+    fig.suptitle(
+        "Where the whole policy's energy per chunk goes (arithmetic only, no memory traffic)", fontsize=10
+    )
+    fig.tight_layout()
+    paths.append(out_dir / "whole_policy.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
     return paths

@@ -63,16 +63,48 @@ class EnergyReport:
     def ann_macs(self) -> float:
         return sum(r.macs for r in self.ann_layers)
 
+    def chunk_parts(self, e_ac_pj: float | None = None, e_mac_pj: float | None = None) -> dict:
+        """Where a chunk's energy goes (uJ), for SDP (``"SDP"``) and the ANN twin (``"ANN"``):
+        observation encoder, denoiser steps, refiner steps and condition, priced at (E_AC, E_MAC)
+        in pJ (default: the report's own)."""
+        ac = self.e_ac_pj if e_ac_pj is None else e_ac_pj
+        mac = self.e_mac_pj if e_mac_pj is None else e_mac_pj
+        snn_step = (ac * self.sops + mac * self.snn_float_macs) * 1e-6
+        encoder = mac * self.encoder_macs_per_chunk * 1e-6
+        steps = self.num_inference_steps
+        return {
+            "SDP": {
+                "observation encoder": encoder,
+                "denoiser": (steps - self.refiner_steps) * snn_step,
+                "refiner": mac * self.refiner_macs_per_chunk * 1e-6,
+                "condition": mac * self.condition_macs_per_chunk * 1e-6,
+            },
+            "ANN": {
+                "observation encoder": encoder,
+                "denoiser": steps * mac * self.ann_macs * 1e-6,
+                "refiner": 0.0,
+                "condition": mac * self.ann_condition_macs_per_chunk * 1e-6,
+            },
+        }
+
+    def whole_policy(self) -> dict[str, dict]:
+        """:meth:`chunk_parts` at the report's pricing and at int8 45 nm, each with its total."""
+        pricings = {self.preset: (self.e_ac_pj, self.e_mac_pj), "int8-45nm": ENERGY_PRESETS_PJ["int8-45nm"]}
+        out = {}
+        for preset, (ac, mac) in pricings.items():
+            parts = self.chunk_parts(ac, mac)
+            out[preset] = {policy: {**p, "total": sum(p.values())} for policy, p in parts.items()}
+        return out
+
     def totals(self) -> dict:
         e_snn = (self.e_ac_pj * self.sops + self.e_mac_pj * self.snn_float_macs) * 1e-6  # uJ
         e_ann = self.e_mac_pj * self.ann_macs * 1e-6
-        e_enc = self.e_mac_pj * self.encoder_macs_per_chunk * 1e-6
-        e_cond_snn = self.e_mac_pj * self.condition_macs_per_chunk * 1e-6
-        e_cond_ann = self.e_mac_pj * self.ann_condition_macs_per_chunk * 1e-6
-        e_refiner = self.e_mac_pj * self.refiner_macs_per_chunk * 1e-6
+        parts = self.chunk_parts()
+        e_enc = parts["SDP"]["observation encoder"]
+        e_cond_snn, e_cond_ann = parts["SDP"]["condition"], parts["ANN"]["condition"]
+        e_refiner = parts["SDP"]["refiner"]
         steps = self.num_inference_steps
-        chunk_snn = (steps - self.refiner_steps) * e_snn + e_refiner + e_enc + e_cond_snn
-        chunk_ann = steps * e_ann + e_enc + e_cond_ann
+        chunk_snn, chunk_ann = sum(parts["SDP"].values()), sum(parts["ANN"].values())
         spike_rows = [r for r in self.snn_layers if r.kind == "spike"]
         dense_spike_macs = sum(r.macs for r in spike_rows)
         return {
@@ -110,6 +142,7 @@ class EnergyReport:
             "snn_timesteps": self.snn_timesteps,
             "n_samples": self.n_samples,
             "totals": self.totals(),
+            "whole_policy_per_chunk_uJ": self.whole_policy(),
             "snn_layers": [
                 {k: v for k, v in asdict(r).items() if not k.startswith("_")} for r in self.snn_layers
             ],
@@ -147,6 +180,12 @@ class EnergyReport:
                 f"hybrid: the float refiner takes the last {self.refiner_steps} of the {chunk['num_inference_steps']} "
                 f"steps, {chunk['refiner_uJ']:.4g} uJ of the SNN chunk ({self.refiner_macs_per_chunk:.4g} MACs)",
             )
+        whole = self.whole_policy()
+        lines += ["", "whole policy per action chunk, uJ (arithmetic only, no memory traffic):"]
+        lines.append(f"{'':<22}" + "".join(f"{f'{preset} SDP':>20}{'ANN':>10}" for preset in whole))
+        for part in ("observation encoder", "denoiser", "refiner", "condition", "total"):
+            cells = "".join(f"{w['SDP'][part]:20.4g}{w['ANN'][part]:10.4g}" for w in whole.values())
+            lines.append(f"  {part:<20}{cells}")
         return "\n".join(lines)
 
 
