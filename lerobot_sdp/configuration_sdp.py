@@ -10,6 +10,7 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 from lerobot_sdp.spiking import RESETS, SURROGATES
+from lerobot_sdp.spiking_resnet import SPIKING_BACKBONES
 
 THRESHOLD_MODES = ("lcmt", "fixed")
 READOUTS = ("spikes", "membrane")
@@ -38,6 +39,10 @@ class SpikingDiffusionConfig(DiffusionConfig):
       and the ANN alike, at a tenth of the energy and time per chunk (docs/results.md). Training
       is the same under either scheduler: both add noise with the same schedule over the
       ``num_train_timesteps`` steps. A checkpoint saved with DDPM keeps its sampler.
+
+    ``vision_backbone`` takes torchvision's ResNets, as LeRobot's, or ``"spiking_resnet18"``:
+    ResNet-18's layout in this package's LIF/LCMT neurons, its every conv but the stem reading
+    spikes (:mod:`lerobot_sdp.spiking_resnet`; trained from scratch; not in the paper).
 
     Six defaults differ from the paper; without them SDP learns far less on the real Push-T
     data (``docs/research/``):
@@ -188,7 +193,19 @@ class SpikingDiffusionConfig(DiffusionConfig):
 
     def _validate(self) -> None:
         self._check_diffusion_fields()
-        super().__post_init__()
+        spiking_backbone = self.vision_backbone in SPIKING_BACKBONES
+        if spiking_backbone:  # DiffusionConfig knows torchvision's ResNets only
+            if self.pretrained_backbone_weights is not None:
+                raise ValueError(
+                    f"`vision_backbone`={self.vision_backbone!r} has no pretrained weights; set "
+                    f"`pretrained_backbone_weights` to None (got {self.pretrained_backbone_weights!r})."
+                )
+            self.vision_backbone = "resnet18"
+        try:
+            super().__post_init__()
+        finally:
+            if spiking_backbone:
+                self.vision_backbone = "spiking_resnet18"
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps - self.n_obs_steps + 1
         if not isinstance(self.snn_timesteps, int) or self.snn_timesteps < 1:

@@ -41,6 +41,8 @@ from torch import Tensor, nn
 from lerobot_sdp.configuration_sdp import SpikingDiffusionConfig
 from lerobot_sdp.model_card import make_model_card
 from lerobot_sdp.processor_sdp import check_saved_normalizer
+from lerobot_sdp.spiking import LIFNode
+from lerobot_sdp.spiking_resnet import SPIKING_BACKBONES, SpikingResNet18
 from lerobot_sdp.spiking_unet import SpikingConditionalUnet1d
 from lerobot_sdp.teacher import build_refiner, load_refiner, load_teacher, warm_start
 
@@ -81,7 +83,18 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
                 f"SpikingDiffusionPolicy needs a config of type 'sdp', got type "
                 f"{getattr(config, 'type', type(config).__name__)!r} ({type(config).__name__})."
             )
-        super().__init__(config, **kwargs)
+        spiking_backbone = config.vision_backbone in SPIKING_BACKBONES
+        if spiking_backbone:  # LeRobot builds torchvision's ResNet-18; its backbone is replaced below
+            config.vision_backbone = "resnet18"
+        try:
+            super().__init__(config, **kwargs)
+        finally:
+            if spiking_backbone:
+                config.vision_backbone = "spiking_resnet18"
+        if spiking_backbone and config.image_features:
+            encoders = self.diffusion.rgb_encoder
+            for encoder in encoders if isinstance(encoders, nn.ModuleList) else [encoders]:
+                encoder.backbone = SpikingResNet18(config)  # the same feature-map shape
         # DiffusionModel built the ANN U-Net; read its FiLM input size (step embedding +
         # observation features, as LeRobot computed them) and put the spiking U-Net in its place.
         ann_unet = getattr(self.diffusion.unet, "_orig_mod", self.diffusion.unet)
@@ -143,7 +156,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         m gets ``threshold_lr`` (None: the weights' ``optimizer_lr``) and no weight decay,
         which would pull every theta towards 0 whatever the loss says.
         """
-        thresholds = [lif.m for _, lif in self.spiking_unet.lif_nodes() if lif.threshold_mode == "lcmt"]
+        lifs = [m for m in self.diffusion.modules() if isinstance(m, LIFNode)]  # U-Net and encoder
+        thresholds = [lif.m for lif in lifs if lif.threshold_mode == "lcmt"]
         ids = {id(p) for p in thresholds}
         weights = [p for p in self.diffusion.parameters() if id(p) not in ids and p.requires_grad]
         groups = [{"params": weights}]

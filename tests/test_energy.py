@@ -103,6 +103,26 @@ def test_spike_accumulates_match_a_spike_by_spike_count(layer):
         assert row.macs == spikes.numel() * 4 * 4
 
 
+@pytest.mark.parametrize("stride, padding", [(1, 1), (2, 1), (2, 0)])
+def test_conv2d_spike_accumulates_match_a_spike_by_spike_count(stride, padding):
+    """The spiking image encoder's convs: each spike meets C_out weights per tap inside the output."""
+    layer = nn.Conv2d(3, 4, 3, stride, padding)
+    spikes = (torch.rand(2, 3, 6, 7, generator=torch.Generator().manual_seed(0)) < 0.4).float()
+    counter = OperationCounter(layer, snn_timesteps=1)
+    out = layer(spikes)
+    h_out, w_out = out.shape[-2:]
+    count = 0
+    for _, _, i, j in spikes.nonzero().tolist():
+        for di in range(3):
+            for dj in range(3):  # output (o, p) reads input (o * stride + di - pad, p * stride + dj - pad)
+                o, ro = divmod(i - di + padding, stride)
+                q, rq = divmod(j - dj + padding, stride)
+                count += 4 * (ro == rq == 0 and 0 <= o < h_out and 0 <= q < w_out)
+    row = counter.results()[0]
+    assert row.kind == "spike" and row.sops == count
+    assert row.macs == out.numel() * 3 * 9
+
+
 def test_ann_twin_macs_are_counted_from_lerobot_unet():
     """Every conv of LeRobot's U-Net per step; its condition priced as SDP's: the FiLM encoders'
     observation columns once per chunk, the step MLP and step columns not at all."""

@@ -47,9 +47,15 @@ def dense_macs(module: nn.Module, inp: Tensor, out: Tensor) -> int:
 def spike_accumulates(module: nn.Module, spikes: Tensor) -> float:
     """Accumulates a conv really does on binary input: per spike, C_out / groups weights for
     every kernel tap that lands inside the output (zero padding carries no spike)."""
+    if isinstance(module, nn.Conv2d):  # the spiking image encoder
+        g = module.groups
+        per_group = spikes.reshape(spikes.shape[0], g, -1, *spikes.shape[-2:]).sum(2)
+        ones = torch.ones(g, 1, *module.kernel_size, dtype=per_group.dtype, device=per_group.device)
+        taps = nn.functional.conv2d(per_group, ones, None, module.stride, module.padding, module.dilation, g)
+        return float(taps.sum()) * (module.out_channels // g)
     if not isinstance(module, (nn.Conv1d, nn.ConvTranspose1d)):
         raise TypeError(
-            f"spike accumulates are counted for Conv1d / ConvTranspose1d, not {type(module).__name__}"
+            f"spike accumulates are counted for Conv1d / ConvTranspose1d / Conv2d, not {type(module).__name__}"
         )
     g = module.groups
     per_group = spikes.reshape(spikes.shape[0], g, -1, spikes.shape[-1]).sum(

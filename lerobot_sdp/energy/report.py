@@ -11,7 +11,9 @@ The paper prints them as "uJ"; they are picojoules per operation. The model coun
 Counts are per sample and per denoising step; a chunk is ``num_inference_steps`` steps, plus
 one pass of the condition's observation columns (the FiLM linears and the condition skip; the
 ANN's FiLM encoders priced the same way), plus, for image policies, one pass of the observation
-encoder (the same float ANN for SDP and the ANN baseline, so it is reported as its own share).
+encoder (reported as its own share): LeRobot's float ResNet for both, or for SDP with
+``vision_backbone="spiking_resnet18"`` its spikes counted as the U-Net's are, against the dense
+MACs of the same convs for the ANN.
 A hybrid policy's float refiner (``refiner_path``) takes the last ``refiner_steps`` steps of
 SDP's chunk: those steps are charged its MACs (every layer of its U-Net, its FiLM maps included)
 instead of SDP's operations.
@@ -23,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from lerobot_sdp.energy.counting import LayerCount, OperationCounter, count_ann_twin, spike_input_layers
+from lerobot_sdp.spiking_resnet import SpikingResNet18
 
 # (E_AC, E_MAC) in picojoules per operation, 45 nm (Horowitz, ISSCC 2014).
 ENERGY_PRESETS_PJ = {
@@ -44,7 +47,9 @@ class EnergyReport:
     n_samples: int
     snn_layers: list[LayerCount]
     ann_layers: list[LayerCount]
-    encoder_macs_per_chunk: float = 0.0
+    encoder_macs_per_chunk: float = 0.0  # dense: the float encoder's MACs, the ANN's
+    encoder_sops_per_chunk: float = 0.0  # a spiking encoder's accumulates
+    encoder_float_macs_per_chunk: float | None = None  # a spiking encoder's float MACs (None: all dense)
     condition_macs_per_chunk: float = 0.0  # SDP's observation terms of the condition maps
     ann_condition_macs_per_chunk: float = 0.0  # the same for the ANN twin
     thresholds: dict[str, list[float]] = field(default_factory=dict)
@@ -71,10 +76,12 @@ class EnergyReport:
         mac = self.e_mac_pj if e_mac_pj is None else e_mac_pj
         snn_step = (ac * self.sops + mac * self.snn_float_macs) * 1e-6
         encoder = mac * self.encoder_macs_per_chunk * 1e-6
+        float_macs = self.encoder_float_macs_per_chunk
+        float_macs = self.encoder_macs_per_chunk if float_macs is None else float_macs
         steps = self.num_inference_steps
         return {
             "SDP": {
-                "observation encoder": encoder,
+                "observation encoder": (ac * self.encoder_sops_per_chunk + mac * float_macs) * 1e-6,
                 "denoiser": (steps - self.refiner_steps) * snn_step,
                 "refiner": mac * self.refiner_macs_per_chunk * 1e-6,
                 "condition": mac * self.condition_macs_per_chunk * 1e-6,
@@ -229,7 +236,15 @@ def measure_energy(
         unet, snn_timesteps=config.snn_timesteps, spike_layers=spike_input_layers(unet)
     )
     encoder = getattr(policy.diffusion, "rgb_encoder", None)
-    encoder_counter = OperationCounter(encoder, spike_layers=set()) if encoder is not None else None
+    encoder_counter = None
+    if encoder is not None:
+        spiking = {
+            f"{name}.{conv}" if name else conv
+            for name, m in encoder.named_modules()
+            if isinstance(m, SpikingResNet18)
+            for conv in m.spike_input_convs()
+        }
+        encoder_counter = OperationCounter(encoder, snn_timesteps=config.snn_timesteps, spike_layers=spiking)
     refined = policy.refined_timesteps()
     refiner_counter = OperationCounter(policy.refiner, spike_layers=set()) if refined else None
     batches = list(batches)
@@ -260,10 +275,13 @@ def measure_energy(
         counter.remove()
         bar.close()
     # batch_size stays 1 in these counters, so their rows hold sums over every call and sample
-    encoder_macs = refiner_macs = 0.0
-    if encoder_counter is not None:
+    encoder_macs = encoder_sops = encoder_float_macs = refiner_macs = 0.0
+    if encoder_counter is not None:  # spike rows hold dense MACs per SNN timestep: the ANN's
         encoder_counter.remove()
-        encoder_macs = sum(r.macs for r in encoder_counter.rows.values()) / n_samples
+        rows = encoder_counter.rows.values()
+        encoder_macs = sum(r.macs for r in rows) / n_samples
+        encoder_sops = sum(r.sops for r in rows) / n_samples
+        encoder_float_macs = sum(r.float_macs for r in rows) / n_samples
     if refiner_counter is not None:
         refiner_counter.remove()
         refiner_macs = sum(r.macs for r in refiner_counter.rows.values()) / n_samples
@@ -278,6 +296,8 @@ def measure_energy(
         snn_layers=counter.results(),
         ann_layers=ann_layers,
         encoder_macs_per_chunk=encoder_macs,
+        encoder_sops_per_chunk=encoder_sops,
+        encoder_float_macs_per_chunk=encoder_float_macs,
         condition_macs_per_chunk=float(unet.observation_condition_macs()),
         ann_condition_macs_per_chunk=ann_condition_macs,
         thresholds={name: lif.threshold.detach().cpu().tolist() for name, lif in unet.lif_nodes()},
