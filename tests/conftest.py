@@ -75,8 +75,6 @@ def make_tiny_pusht_dataset(
 
     rng = np.random.default_rng(0)
     features = pusht_features(images)
-    if images:  # what LeRobot's pixels_agent_pos env gives a policy: the image and the agent position
-        del features["observation.environment_state"]
     dataset = LeRobotDataset.create(
         f"local/{root.name}", fps=10, features=features, root=root, use_videos=False
     )

@@ -36,8 +36,9 @@ def test_converts_a_written_zarr_and_loads(tmp_path):
     assert (dataset.num_episodes, dataset.num_frames) == (2, 24)
     reloaded = LeRobotDataset("local/tiny", root=tmp_path / "out")
     item = reloaded[11]
-    assert item["observation.environment_state"].shape == (16,)
-    assert item["observation.image"].shape == (3, 96, 96)
+    # image Push-T, as lerobot/pusht and gym-pusht's pixels_agent_pos: no keypoints
+    assert "observation.environment_state" not in item
+    assert item["observation.image"].shape == (3, 96, 96) and item["observation.state"].shape == (2,)
     assert bool(item["next.done"]) and not bool(reloaded[10]["next.done"])
     assert list(tmp_path.glob(".out.partial-*")) == []
 

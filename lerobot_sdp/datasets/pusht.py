@@ -10,12 +10,17 @@ the block pose is set after ``reset(options={"reset_to_state": state})``):
 
     observation.state              (2,)  agent position (the env's ``agent_pos``)
     observation.environment_state  (16,) the 8 block keypoints gym-pusht computes at that state
+                                         (without ``--images``)
     action                         (2,)  commanded agent target
     next.reward                    (1,)  clip(coverage / 0.95, 0, 1) after the frame's action, from
                                          gym-pusht's step from the replayed state, as lerobot-eval sees it
     next.success                   (1,)  coverage > 0.95 after the action
     next.done                      (1,)  True on each episode's last frame
     observation.image              (96, 96, 3) from ``data/img`` (``--images``; stored as PNG frames)
+
+With ``--images`` the dataset is LeRobot's image Push-T (``lerobot/pusht``): the camera frame and
+the agent position, what ``--env.obs_type=pixels_agent_pos`` gives a policy, and no keypoints,
+which that env does not provide.
 
 The dataset is written to a temporary folder beside ``root`` and moved into place only when
 complete, so an error never leaves a half-written dataset.
@@ -45,15 +50,17 @@ class PushTConversionError(ValueError):
 
 
 def pusht_features(with_images: bool) -> dict:
+    """Keypoint Push-T's features, or with images image Push-T's (frame and agent position)."""
     features = {
         "observation.state": {"dtype": "float32", "shape": (2,), "names": {"axes": ["x", "y"]}},
-        "observation.environment_state": {
+        "action": {"dtype": "float32", "shape": (2,), "names": {"axes": ["x", "y"]}},
+    }
+    if not with_images:
+        features["observation.environment_state"] = {
             "dtype": "float32",
             "shape": (16,),
             "names": {"keypoints": [f"{axis}{i}" for i in range(8) for axis in ("x", "y")]},
-        },
-        "action": {"dtype": "float32", "shape": (2,), "names": {"axes": ["x", "y"]}},
-    }
+        }
     return {**features, **outcome_and_image_features((96, 96, 3) if with_images else None)}
 
 
@@ -187,7 +194,6 @@ def convert_pusht(
                     _, reward, _, _, info = pusht.step(arrays["action"][i])
                     frame = {
                         "observation.state": obs["agent_pos"].astype(np.float32),
-                        "observation.environment_state": obs["environment_state"].astype(np.float32),
                         "action": arrays["action"][i].astype(np.float32),
                         "next.reward": np.array([reward], np.float32),
                         "next.success": np.array([info["is_success"]]),
@@ -196,6 +202,8 @@ def convert_pusht(
                     }
                     if with_images:
                         frame["observation.image"] = np.clip(images[i - start], 0, 255).astype(np.uint8)
+                    else:
+                        frame["observation.environment_state"] = obs["environment_state"].astype(np.float32)
                     dataset.add_frame(frame)
                 dataset.save_episode()
                 n_done += end - start
