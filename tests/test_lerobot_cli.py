@@ -436,6 +436,44 @@ def test_image_sdp_trains_and_evaluates_on_pixels(tmp_path):
     _eval(model_dir, tmp_path / "eval_pixels", obs_type="pixels_agent_pos")
 
 
+def test_the_image_recipe_trains_the_spiking_encoder_and_evaluates_on_pixels(tmp_path):
+    """configs/sdp_pusht_image.json (crop 84, GroupNorm, spatial softmax) with the spiking
+    ResNet-18, through lerobot-train and lerobot-eval; lerobot-sdp-energy counts its spikes."""
+    data = make_tiny_pusht_dataset(tmp_path / "tiny_pusht_images", length=30, images=True)
+    out = tmp_path / "train_spiking_encoder"
+    recipe = Path(__file__).parents[1] / "configs" / "sdp_pusht_image.json"
+    _run(
+        "lerobot-train",
+        f"--config_path={recipe}",
+        f"--dataset.repo_id=local/{data.name}",
+        f"--dataset.root={data}",
+        "--dataset.episodes=null",
+        "--policy.vision_backbone=spiking_resnet18",
+        *TINY_POLICY,
+        *TWO_STEPS,
+        f"--output_dir={out}",
+    )
+    model_dir = out / "checkpoints" / "000002" / "pretrained_model"
+    config = json.loads((model_dir / "config.json").read_text())
+    assert (config["vision_backbone"], config["crop_shape"]) == ("spiking_resnet18", [84, 84])
+    weights = load_file(model_dir / "model.safetensors")
+    assert "diffusion.rgb_encoder.backbone.blocks.7.lif2.m" in weights  # one encoder, its LCMT thresholds
+    _eval(model_dir, tmp_path / "eval_pixels", obs_type="pixels_agent_pos")
+    log = _run(
+        "lerobot-sdp-energy",
+        f"--policy.path={model_dir}",
+        f"--dataset.repo_id=local/{data.name}",
+        f"--dataset.root={data}",
+        "--n-batches=1",
+        "--batch-size=2",
+        f"--output-dir={tmp_path / 'energy'}",
+    )
+    whole = json.loads((tmp_path / "energy" / "energy.json").read_text())["whole_policy_per_chunk_uJ"]
+    sdp, ann = whole["fp32-45nm"]["SDP"], whole["fp32-45nm"]["ANN"]
+    assert 0 < sdp["observation encoder"] < ann["observation encoder"]
+    assert "whole policy per action chunk" in log
+
+
 @pytest.mark.parametrize(
     "flag, message",
     [
