@@ -151,7 +151,8 @@ class SpikingDiffusionPolicy(DiffusionPolicy):
         return {int(t) for t in scheduler.timesteps[len(scheduler.timesteps) - k :]}
 
     def get_optim_params(self) -> list[dict]:
-        """Two parameter groups: the network's weights, and the LCMT threshold parameters m.
+        """Two parameter groups: the network's weights (a frozen refiner's left out), and the LCMT
+        threshold parameters m of every LIF layer (the U-Net's, and a spiking encoder's).
 
         m gets ``threshold_lr`` (None: the weights' ``optimizer_lr``) and no weight decay,
         which would pull every theta towards 0 whatever the loss says.

@@ -257,6 +257,9 @@ def test_figures_and_json(tmp_path):
     report = measure_energy(_policy(), _obs_batches(1), progress=False)
     paths = save_figures(report, tmp_path)
     assert [p.name for p in paths] == ["firing_rates.png", "thresholds.png", "energy.png", "whole_policy.png"]
+    int8 = measure_energy(_policy(), _obs_batches(1), preset="int8-45nm", progress=False)
+    assert list(int8.whole_policy()) == ["int8-45nm"]  # priced once, and drawn once
+    assert save_figures(int8, tmp_path / "int8")[-1].stat().st_size > 5000
     assert all(p.stat().st_size > 5000 for p in paths)
     data = json.loads(json.dumps(report.to_dict()))
     for part in ("per_denoising_step", "per_action_chunk"):

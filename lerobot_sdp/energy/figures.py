@@ -73,7 +73,8 @@ def save_figures(report: EnergyReport, out_dir: Path) -> list[Path]:
     whole = report.whole_policy()
     parts = {"observation encoder": "tab:green", "denoiser": "tab:orange", "refiner": "tab:purple"}
     parts["condition"] = "tab:blue"
-    fig, axes = plt.subplots(1, len(whole), figsize=(4.5 * len(whole), 4))
+    fig, axes = plt.subplots(1, len(whole), figsize=(4.5 * len(whole), 4), squeeze=False)
+    axes = axes[0]  # one pricing when the report's is int8 already
     for ax, (preset, policies) in zip(axes, whole.items(), strict=True):
         for i, uj in enumerate(policies.values()):
             bottom = 0.0
