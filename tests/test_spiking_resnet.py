@@ -98,7 +98,7 @@ def test_an_image_sdp_with_the_spiking_encoder_acts_trains_and_round_trips(tmp_p
     backbone = _encoder(policy).backbone
     assert backbone.blocks[3].conv1.weight.grad.abs().sum() > 0
     encoder_m = {id(m.m) for m in backbone.modules() if isinstance(m, LIFNode)}
-    assert backbone.lif1.m.grad is not None
+    assert backbone.lif1.m.grad.abs().sum() > 0  # the stem LIF's thresholds learn too
     groups = policy.get_optim_params()
     assert encoder_m <= {id(p) for p in groups[1]["params"]} and groups[1]["weight_decay"] == 0.0
 
