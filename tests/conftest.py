@@ -36,6 +36,25 @@ def small_config(**overrides) -> SpikingDiffusionConfig:
     return SpikingDiffusionConfig(**small_network(**{"num_inference_steps": 3, **overrides}))
 
 
+def save_ann(folder, seed: int = 1, **overrides) -> str:
+    """A LeRobot ``diffusion`` checkpoint on :func:`small_network` at Chi's horizon 16 / 8, from scratch."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    kwargs = small_network(horizon=16, n_action_steps=8, pretrained_backbone_weights=None)
+    kwargs.update(overrides)
+    torch.manual_seed(seed)
+    DiffusionPolicy(DiffusionConfig(**kwargs)).save_pretrained(folder)
+    return str(folder)
+
+
+def fits_sdp() -> dict:
+    """What an ANN needs to be SDP's teacher, warm start or refiner: its prediction type and normalization."""
+    return dict(
+        prediction_type="sample", normalization_mapping=dict(SpikingDiffusionConfig().normalization_mapping)
+    )
+
+
 def pusht_batch(batch_size: int = 4, horizon: int = 16, n_obs_steps: int = 2, seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
     return {

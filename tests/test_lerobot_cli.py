@@ -12,7 +12,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from .conftest import make_tiny_pusht_dataset
+from benchmarks import serve_check
+
+from .conftest import fits_sdp, make_tiny_pusht_dataset, save_ann
 from .hub_cache import publish_to_cache
 
 pytestmark = pytest.mark.slow  # every test here needs a LeRobot CLI run in a subprocess
@@ -142,29 +144,9 @@ def test_finetune_from_sdp_checkpoint(trained):
 
 
 def test_lerobot_train_warm_starts_from_an_ann_and_resumes_without_it(trained):
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-
-    from lerobot_sdp import SpikingDiffusionConfig
-
-    from .conftest import ACTION_FEATURES, PUSHT_FEATURES
-
     tmp, data, _, _ = trained
     ann_dir = tmp / "ann"
-    ann_config = DiffusionConfig(
-        input_features=dict(PUSHT_FEATURES),
-        output_features=dict(ACTION_FEATURES),
-        down_dims=(16, 32, 64),
-        diffusion_step_embed_dim=16,
-        horizon=16,
-        n_action_steps=8,
-        prediction_type="sample",
-        normalization_mapping=dict(SpikingDiffusionConfig().normalization_mapping),
-        pretrained_backbone_weights=None,
-        device="cpu",
-    )
-    torch.manual_seed(3)
-    DiffusionPolicy(ann_config).save_pretrained(ann_dir)
+    save_ann(ann_dir, seed=3, down_dims=(16, 32, 64), diffusion_step_embed_dim=16, **fits_sdp())
     out = tmp / "warm"
     args = ["--dataset.repo_id=local/tiny_pusht", f"--dataset.root={data}", "--env.type=pusht"]
     _run(
@@ -191,29 +173,9 @@ def test_lerobot_train_warm_starts_from_an_ann_and_resumes_without_it(trained):
 def test_a_hybrid_trains_evaluates_and_is_priced_without_its_refiners_folder(trained):
     """``--policy.refiner_path`` at training puts the ANN's U-Net in the checkpoint; at evaluation
     it gives a trained SDP one; ``lerobot-sdp-energy`` charges the refiner's step."""
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-
-    from lerobot_sdp import SpikingDiffusionConfig
-
-    from .conftest import ACTION_FEATURES, PUSHT_FEATURES
-
     tmp, data, plain, _ = trained
     refiner = tmp / "refiner"
-    DiffusionPolicy(
-        DiffusionConfig(
-            input_features=dict(PUSHT_FEATURES),
-            output_features=dict(ACTION_FEATURES),
-            down_dims=(8, 16, 32),
-            diffusion_step_embed_dim=16,
-            horizon=16,
-            n_action_steps=8,
-            prediction_type="sample",
-            normalization_mapping=dict(SpikingDiffusionConfig().normalization_mapping),
-            pretrained_backbone_weights=None,
-            device="cpu",
-        )
-    ).save_pretrained(refiner)
+    save_ann(refiner, down_dims=(8, 16, 32), diffusion_step_embed_dim=16, **fits_sdp())
     plain_sdp = plain / "checkpoints" / "000004" / "pretrained_model"
     alone = _eval(plain_sdp, tmp / "eval_alone")
     attached = _eval(
@@ -472,6 +434,10 @@ def test_the_image_recipe_trains_the_spiking_encoder_and_evaluates_on_pixels(tmp
     sdp, ann = whole["fp32-45nm"]["SDP"], whole["fp32-45nm"]["ANN"]
     assert 0 < sdp["observation encoder"] < ann["observation encoder"]
     assert "whole policy per action chunk" in log
+    # served by lerobot-sdp-policy-server to a client whose camera is renamed onto observation.image
+    served = serve_check.check(str(model_dir), f"local/{data.name}", str(data), starts=2)
+    assert [r["frame"] for r in served["frames"]] == [0, 59]  # first and last of 2 x 30
+    assert served["max_abs_diff"] < 1e-3, served  # pixels: the same actions as select_action's
 
 
 @pytest.mark.parametrize(

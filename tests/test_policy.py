@@ -15,7 +15,14 @@ from safetensors.torch import load_file, save_file
 from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
 from lerobot_sdp.spiking_unet import SpikeGroupNorm
 
-from .conftest import ACTION_FEATURES, PUSHT_FEATURES, pusht_batch, small_config, small_network
+from .conftest import (
+    ACTION_FEATURES,
+    PUSHT_FEATURES,
+    fits_sdp,
+    pusht_batch,
+    save_ann,
+    small_config,
+)
 from .hub_cache import publish_to_cache
 
 
@@ -479,27 +486,13 @@ def test_from_hub_repo_id_through_offline_cache(tmp_path, monkeypatch):
     assert cfg.type == "sdp"
 
 
-def _save_ann_checkpoint(folder, **overrides):
-    """A LeRobot `diffusion` checkpoint with the Push-T features of these tests."""
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-
-    kwargs = small_network(horizon=16, n_action_steps=8, pretrained_backbone_weights=None)
-    kwargs.update(overrides)
-    torch.manual_seed(1)
-    DiffusionPolicy(DiffusionConfig(**kwargs)).save_pretrained(folder)
-
-
 def _save_teacher(folder, **overrides):
     """An ANN that fits ``small_config()``: sample prediction and SDP's normalization (ENV too)."""
-    kwargs = dict(
-        prediction_type="sample", normalization_mapping=dict(SpikingDiffusionConfig().normalization_mapping)
-    )
-    _save_ann_checkpoint(folder, **{**kwargs, **overrides})
+    save_ann(folder, **{**fits_sdp(), **overrides})
 
 
 def test_checkpoint_of_other_type_is_refused(tmp_path):
-    _save_ann_checkpoint(tmp_path)
+    save_ann(tmp_path)
     with pytest.raises(ValueError, match="type 'sdp'.*'diffusion'"):
         SpikingDiffusionPolicy.from_pretrained(tmp_path)
 
@@ -720,7 +713,7 @@ def test_observation_of_wrong_shape_dtype_or_missing_is_named(key, value, error,
 
 
 def test_a_diffusion_checkpoint_relabelled_sdp_is_told_so(tmp_path):
-    _save_ann_checkpoint(tmp_path)
+    save_ann(tmp_path)
     config = json.loads((tmp_path / "config.json").read_text())
     (tmp_path / "config.json").write_text(json.dumps({**config, "type": "sdp"}))
     with pytest.raises(
@@ -909,7 +902,7 @@ def test_the_teacher_is_not_saved_trained_or_needed_to_evaluate(tmp_path):
 )
 def test_a_teacher_that_does_not_fit_is_refused_naming_what_differs(tmp_path, overrides, match):
     if "normalization_mapping" in overrides:
-        _save_ann_checkpoint(tmp_path, prediction_type="sample")  # LeRobot's mapping: no ENV
+        save_ann(tmp_path, prediction_type="sample")  # LeRobot's mapping: no ENV
     else:
         _save_teacher(tmp_path, **overrides)
     policy = _policy(teacher_path=str(tmp_path))

@@ -84,15 +84,17 @@ def server():
     grpc_server.stop(grace=None)
 
 
-def _instruct(stub, folder, policy_type="sdp", actions_per_chunk=6):
-    specs = RemotePolicyConfig(policy_type, str(folder), LEROBOT_FEATURES, actions_per_chunk, "cpu")
+def _instruct(stub, folder, policy_type="sdp", actions_per_chunk=6, features=None, rename_map=None):
+    specs = RemotePolicyConfig(
+        policy_type, str(folder), features or LEROBOT_FEATURES, actions_per_chunk, "cpu", rename_map or {}
+    )
     stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)))
 
 
-def _chunk_for(stub, step: int):
-    obs = TimedObservation(
-        timestamp=time.time(), timestep=step, observation=_robot_observation(step), must_go=True
-    )
+def _chunk_for(stub, step: int, camera="front"):
+    observation = _robot_observation(step)
+    observation[camera] = observation.pop("front")
+    obs = TimedObservation(timestamp=time.time(), timestep=step, observation=observation, must_go=True)
     stub.SendObservations(send_bytes_in_chunks(pickle.dumps(obs), services_pb2.Observation, silent=True))
     reply = stub.GetActions(services_pb2.Empty())
     assert reply.data, "the server sent no actions (it logs the error as 'Error in StreamActions')"
@@ -151,6 +153,39 @@ def test_a_keypoint_sdp_is_refused_when_the_client_names_it(tmp_path, server):
     assert servicer.policy is None
 
 
+def test_a_camera_renamed_onto_the_policys_image_key_is_served(tmp_path, server):
+    """LeRobot's server resizes by the camera's own key, before the client's rename_map."""
+    stub, servicer, _ = server
+    _save_image_sdp(tmp_path)
+    features = hw_to_dataset_features(
+        {"x.pos": float, "y.pos": float, "top": (IMAGE[1], IMAGE[2], 3)}, "observation", use_video=False
+    )
+    stub.Ready(services_pb2.Empty())
+    _instruct(
+        stub, tmp_path, features=features, rename_map={"observation.images.top": "observation.images.front"}
+    )
+    seen = []
+    encode = servicer.policy.diffusion._prepare_global_conditioning
+    servicer.policy.diffusion._prepare_global_conditioning = lambda b: (seen.append(b), encode(b))[1]
+    _, actions = _chunk_for(stub, 0, camera="top")
+    assert len(actions) == 6
+    image = seen[0]["observation.images"]  # (B, n_obs_steps, cameras, C, H, W), normalized
+    sent = torch.as_tensor(_robot_observation(0)["front"]).permute(2, 0, 1).float() / 255
+    assert torch.allclose(image[0, -1, 0], (sent - 0.5) / 0.25, atol=1e-5)
+
+
+def test_an_image_no_camera_gives_is_refused_at_the_instructions(tmp_path, server):
+    stub, servicer, _ = server
+    _save_image_sdp(tmp_path)
+    features = hw_to_dataset_features(
+        {"x.pos": float, "y.pos": float, "wrist": (IMAGE[1], IMAGE[2], 3)}, "observation", use_video=False
+    )
+    stub.Ready(services_pb2.Empty())
+    with pytest.raises(grpc.RpcError, match=r"image `observation.images.front`.*observation.images.wrist"):
+        _instruct(stub, tmp_path, features=features)
+    assert servicer.policy is None
+
+
 def test_the_command_line_server_answers_a_client():
     port = _free_port()
     exe = Path(sys.executable).with_name("lerobot-sdp-policy-server")
@@ -160,7 +195,7 @@ def test_the_command_line_server_answers_a_client():
     )
     try:
         channel = grpc.insecure_channel(f"127.0.0.1:{port}")
-        grpc.channel_ready_future(channel).result(timeout=60)
+        grpc.channel_ready_future(channel).result(timeout=180)  # the import is slow on a busy machine
         services_pb2_grpc.AsyncInferenceStub(channel).Ready(services_pb2.Empty())
         channel.close()
     finally:

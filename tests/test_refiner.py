@@ -3,32 +3,21 @@
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from torch import nn
 
-from lerobot_sdp import SpikingDiffusionConfig, SpikingDiffusionPolicy
+from lerobot_sdp import SpikingDiffusionPolicy
 from lerobot_sdp.energy import OperationCounter, measure_energy
 from lerobot_sdp.model_card import make_model_card
 
-from .conftest import pusht_batch, small_config, small_network
+from .conftest import fits_sdp, pusht_batch, save_ann, small_config
 
 REFINER_DIMS = (16, 32, 64)
 
 
 def _save_refiner(folder, **overrides):
     """A narrower LeRobot ANN that fits ``small_config()`` as a refiner."""
-    kwargs = small_network(
-        horizon=16,
-        n_action_steps=8,
-        pretrained_backbone_weights=None,
-        prediction_type="sample",
-        normalization_mapping=dict(SpikingDiffusionConfig().normalization_mapping),
-        down_dims=REFINER_DIMS,
-    )
-    torch.manual_seed(1)
-    DiffusionPolicy(DiffusionConfig(**{**kwargs, **overrides})).save_pretrained(folder)
-    return str(folder)
+    return save_ann(folder, **{**fits_sdp(), "down_dims": REFINER_DIMS, **overrides})
 
 
 def _policy(**overrides):
