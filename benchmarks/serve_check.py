@@ -95,12 +95,17 @@ class Client:
         return torch.stack([a.get_action() for a in pickle.loads(reply.data)])
 
 
-def local_actions(policy, pre, post, frame: dict, image_key: str, seed: int) -> torch.Tensor:
-    """``n_action_steps`` actions by ``select_action`` from a fresh history on ``frame``."""
-    batch = {
+def _observation(frame: dict, image_key: str) -> dict:
+    """``frame`` as a batch of one, as ``lerobot-eval`` hands it to the preprocessor."""
+    return {
         "observation.state": torch.as_tensor(frame["state"]).float()[None],
         image_key: torch.as_tensor(frame["image"]).permute(2, 0, 1)[None].float() / 255,
     }
+
+
+def local_actions(policy, pre, post, frame: dict, image_key: str, seed: int) -> torch.Tensor:
+    """``n_action_steps`` actions by ``select_action`` from a fresh history on ``frame``."""
+    batch = _observation(frame, image_key)
     policy.reset()
     torch.manual_seed(seed)
     with torch.no_grad():
@@ -143,13 +148,7 @@ def check(policy_path: str, repo_id: str, root: str | None, starts: int = 4, chu
 
 
 def latency(policy, pre, client: Client, frame: dict, image_key: str, chunks: int, budget: float) -> dict:
-    batch = pre(
-        {
-            "observation.state": torch.as_tensor(frame["state"]).float()[None],
-            image_key: torch.as_tensor(frame["image"]).permute(2, 0, 1)[None].float() / 255,
-        }
-    )
-    batch = {k: v for k, v in batch.items() if k.startswith("observation.")}
+    batch = {k: v for k, v in pre(_observation(frame, image_key)).items() if k.startswith("observation.")}
     alone, served = [], []
     with torch.no_grad():
         for i in tqdm(range(chunks + 2), desc="chunk latency"):

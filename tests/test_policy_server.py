@@ -69,9 +69,14 @@ def _robot_observation(step: int) -> dict:
     }
 
 
-LEROBOT_FEATURES = hw_to_dataset_features(
-    {"x.pos": float, "y.pos": float, "front": (IMAGE[1], IMAGE[2], 3)}, "observation", use_video=False
-)
+def _robot_features(camera: str) -> dict:
+    """The dataset features a client builds for a robot with two motors and one camera."""
+    return hw_to_dataset_features(
+        {"x.pos": float, "y.pos": float, camera: (IMAGE[1], IMAGE[2], 3)}, "observation", use_video=False
+    )
+
+
+LEROBOT_FEATURES = _robot_features("front")
 
 
 @pytest.fixture
@@ -157,9 +162,7 @@ def test_a_camera_renamed_onto_the_policys_image_key_is_served(tmp_path, server)
     """LeRobot's server resizes by the camera's own key, before the client's rename_map."""
     stub, servicer, _ = server
     _save_image_sdp(tmp_path)
-    features = hw_to_dataset_features(
-        {"x.pos": float, "y.pos": float, "top": (IMAGE[1], IMAGE[2], 3)}, "observation", use_video=False
-    )
+    features = _robot_features("top")
     stub.Ready(services_pb2.Empty())
     _instruct(
         stub, tmp_path, features=features, rename_map={"observation.images.top": "observation.images.front"}
@@ -177,9 +180,7 @@ def test_a_camera_renamed_onto_the_policys_image_key_is_served(tmp_path, server)
 def test_an_image_no_camera_gives_is_refused_at_the_instructions(tmp_path, server):
     stub, servicer, _ = server
     _save_image_sdp(tmp_path)
-    features = hw_to_dataset_features(
-        {"x.pos": float, "y.pos": float, "wrist": (IMAGE[1], IMAGE[2], 3)}, "observation", use_video=False
-    )
+    features = _robot_features("wrist")
     stub.Ready(services_pb2.Empty())
     with pytest.raises(grpc.RpcError, match=r"image `observation.images.front`.*observation.images.wrist"):
         _instruct(stub, tmp_path, features=features)
