@@ -39,7 +39,7 @@ from benchmarks import ablation
 from benchmarks.common import provenance
 from lerobot_sdp import SpikingDiffusionPolicy
 from lerobot_sdp.energy import ENERGY_PRESETS_PJ, measure_energy
-from lerobot_sdp.energy.counting import count_ann_twin
+from lerobot_sdp.energy.counting import OperationCounter, count_ann_twin
 
 PRICING = ("fp32-45nm", "int8-45nm")
 CHUNK_STEPS = 10
@@ -57,11 +57,13 @@ DEFAULT_VARIANTS = [
 ]
 
 
-def denoiser_energy(policy, config, held_out: dict, steps: int = CHUNK_STEPS) -> dict:
+def policy_energy(policy, config, held_out: dict, steps: int = CHUNK_STEPS) -> dict:
     """Operations per denoising step of one sample, and energy per chunk of ``steps`` denoising
-    steps (uJ) at each pricing; SDP's firing rates are measured with its sampler at its own
-    ``num_inference_steps``. A hybrid SDP's refiner steps are its MACs, counted as it runs."""
-    refiner_steps, refiner_macs = 0, 0.0
+    steps (uJ) at each pricing of all that runs at inference: the denoiser, the condition, a
+    hybrid's refiner and an image policy's observation encoder. SDP's firing rates are measured
+    with its sampler at its own ``num_inference_steps``; a refiner's steps are its MACs, counted
+    as it runs; a float encoder's are its MACs (a spiking one's, its spikes)."""
+    refiner_steps, refiner_macs, report = 0, 0.0, None
     if isinstance(policy, SpikingDiffusionPolicy):
         obs = {k: v[:ENERGY_SAMPLES] for k, v in held_out.items() if k.startswith("observation.")}
         torch.manual_seed(0)
@@ -74,15 +76,39 @@ def denoiser_energy(policy, config, held_out: dict, steps: int = CHUNK_STEPS) ->
         cond_dim = unet.down_modules[0][0].cond_encoder[-1].in_features - config.diffusion_step_embed_dim
         rows, condition = count_ann_twin(config, cond_dim)
         sops, macs, rate = 0.0, sum(r.macs for r in rows), None
+    # the refiner's MACs run once per chunk in all: priced as the condition's are
+    energy = chunk_energy(sops, macs, condition + refiner_macs, steps - refiner_steps)
+    encoder = observation_encoder_energy(policy, held_out, report)
     return {
         "sops_per_step": sops,
         "float_macs_per_step": macs,
         "condition_macs_per_chunk": condition,
         "mean_firing_rate": rate,
         **({"refiner_steps": refiner_steps, "refiner_macs_per_chunk": refiner_macs} if refiner_steps else {}),
-        # the refiner's MACs run once per chunk in all: priced as the condition's are
-        "energy_uJ_per_chunk": chunk_energy(sops, macs, condition + refiner_macs, steps - refiner_steps),
+        **({"observation_encoder_uJ_per_chunk": encoder} if any(encoder.values()) else {}),
+        "energy_uJ_per_chunk": {preset: energy[preset] + encoder[preset] for preset in PRICING},
     }
+
+
+def observation_encoder_energy(policy, observations: dict, report=None) -> dict[str, float]:
+    """uJ per chunk of an image policy's observation encoder at each pricing (0 without one):
+    SDP's from its energy ``report`` (a spiking encoder's spikes counted), an ANN's as the MACs of
+    its own encoder, run on one frame per camera, times ``n_obs_steps``."""
+    encoder = getattr(policy.diffusion, "rgb_encoder", None)
+    if encoder is None:
+        return dict.fromkeys(PRICING, 0.0)
+    if report is not None:
+        return {p: report.chunk_parts(*ENERGY_PRESETS_PJ[p])["SDP"]["observation encoder"] for p in PRICING}
+    cameras = list(policy.config.image_features)
+    encoders = list(encoder) if isinstance(encoder, torch.nn.ModuleList) else [encoder] * len(cameras)
+    macs = 0.0
+    for key, camera_encoder in zip(cameras, encoders, strict=True):
+        counter = OperationCounter(camera_encoder, spike_layers=set())
+        with torch.no_grad():
+            camera_encoder.eval()(observations[key][:1, 0])
+        counter.remove()
+        macs += sum(r.macs for r in counter.results()) * policy.config.n_obs_steps
+    return {p: ENERGY_PRESETS_PJ[p][1] * macs * 1e-6 for p in PRICING}
 
 
 def chunk_energy(
@@ -100,7 +126,7 @@ def chunk_energy(
 
 
 def run_variant(name: str) -> dict:
-    return ablation.run_variant(name, extra=denoiser_energy)
+    return ablation.run_variant(name, extra=policy_energy)
 
 
 def family(result: dict) -> str:
@@ -143,15 +169,18 @@ def lerobot_eval(
     tool: list[str] | None = None,
     flags: tuple[str, ...] = (),
 ) -> dict:
-    """Coverage and success of the saved policy ``policy`` in gym-pusht (keypoints) with DDIM-``steps``:
-    ``lerobot-eval``'s ``episodes`` episodes at ``env_seed`` into ``out``, or the ones already there.
+    """Coverage and success of the saved policy ``policy`` in gym-pusht with DDIM-``steps``, on
+    keypoints or on camera images as its inputs are: ``lerobot-eval``'s ``episodes`` episodes at
+    ``env_seed`` into ``out``, or the ones already there.
     ``tool``: the command that takes ``lerobot-eval``'s arguments (default: ``lerobot-eval``);
     ``flags``: more of its arguments (e.g. ``--policy.refiner_steps=0``)."""
+    features = json.loads((Path(policy) / "config.json").read_text())["input_features"]
+    keypoints = "observation.environment_state" in features
     command = [
         *(tool or [str(Path(sys.executable).parent / "lerobot-eval")]),
         f"--policy.path={policy}",
         "--env.type=pusht",
-        "--env.obs_type=environment_state_agent_pos",
+        f"--env.obs_type={'environment_state_agent_pos' if keypoints else 'pixels_agent_pos'}",
         f"--eval.n_episodes={episodes}",
         f"--eval.batch_size={episodes}",
         "--eval.use_async_envs=false",
@@ -231,7 +260,7 @@ def reprice(path: Path, root: str) -> None:
             k: torch.rand(ENERGY_SAMPLES, config.n_obs_steps, *f.shape, generator=g) * 2 - 1
             for k, f in config.input_features.items()
         }
-        counts = denoiser_energy(policy, config, observations)
+        counts = policy_energy(policy, config, observations)
         if "condition_macs_per_chunk" not in r:
             r["energy_uJ_per_chunk_condition_every_step"] = r["energy_uJ_per_chunk"]
         r["float_macs_per_step"] = counts["float_macs_per_step"]

@@ -13,7 +13,8 @@ the control budget ``n_action_steps / fps``: the time the chunk's executed actio
 which the next chunk must be ready (Push-T: 8 / 10 Hz = 0.8 s). Untrained weights: on a CPU the
 arithmetic is dense whatever the spikes, so the time does not depend on training.
 ``--refiner-dims`` adds the hybrid, SDP at T_S = 4 with a LeRobot U-Net of those widths
-(``refiner_path``) for the last ``--refiner-steps`` denoising steps.
+(``refiner_path``) for the last ``--refiner-steps`` denoising steps; ``--low-noise-snn-timesteps``
+adds SDP at T_S = 4 with that T_S at the diffusion timesteps t < 40 (``low_noise_snn_timesteps``).
 """
 
 import argparse
@@ -105,12 +106,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--output", type=Path, default=Path("outputs/latency/latency.json"))
     parser.add_argument("--refiner-dims", type=int, nargs="+", default=None, help="add the hybrid rows")
     parser.add_argument("--refiner-steps", type=int, default=2)
+    parser.add_argument(
+        "--low-noise-snn-timesteps", type=int, default=None, help="add SDP with this T_S at t < 40"
+    )
     args = parser.parse_args(argv)
     if min(args.chunks, args.ddpm_chunks) < 1:
         parser.error(f"--chunks and --ddpm-chunks must be >= 1, got {args.chunks} and {args.ddpm_chunks}")
     torch.set_num_threads(args.threads)
     rows = []
     policies = POLICIES + ([("sdp+refiner", 4)] if args.refiner_dims else [])
+    policies += [("sdp+low-noise", 4)] if args.low_noise_snn_timesteps else []
     jobs = [(size, kind, ts, s) for size in args.sizes for kind, ts in policies for s in args.samplers]
     jobs = [j for j in jobs if j[1] != "sdp+refiner" or j[3][1] > args.refiner_steps]
     refiner_folder = tempfile.TemporaryDirectory()
@@ -119,6 +124,10 @@ def main(argv: list[str] | None = None) -> None:
         if kind == "sdp+refiner":
             folder = Path(refiner_folder.name) / size
             policy = make_hybrid(dims, embed, tuple(args.refiner_dims), args.refiner_steps, folder)
+        elif kind == "sdp+low-noise":
+            policy = make_policy(
+                "sdp", dims, embed, "cpu", low_noise_snn_timesteps=args.low_noise_snn_timesteps
+            )
         else:
             policy = make_policy(kind, dims, embed, "cpu", snn_timesteps=ts)
         budget = policy.config.n_action_steps / args.fps
@@ -135,6 +144,11 @@ def main(argv: list[str] | None = None) -> None:
                 **(
                     {"refiner": {"down_dims": args.refiner_dims, "steps": args.refiner_steps}}
                     if kind == "sdp+refiner"
+                    else {}
+                ),
+                **(
+                    {"low_noise_snn_timesteps": args.low_noise_snn_timesteps, "low_noise_below": 40}
+                    if kind == "sdp+low-noise"
                     else {}
                 ),
                 "sampler": f"{scheduler}-{steps}",
@@ -156,12 +170,17 @@ def main(argv: list[str] | None = None) -> None:
     setup = {k: str(v) for k, v in vars(args).items()}
     args.output.write_text(json.dumps({"provenance": provenance(), "setup": setup, "rows": rows}, indent=2))
     print(
-        f"{'size':<8} {'policy':<7} {'sampler':<9} {'p50 s':>8} {'p99 s':>8} {'x ANN':>6}  fits {budget:.2f} s"
+        f"{'size':<8} {'policy':<9} {'sampler':<9} {'p50 s':>8} {'p99 s':>8} {'x ANN':>6}  fits {budget:.2f} s"
     )
     for r in rows:
-        name = {"ann": "ANN", "sdp+refiner": "SDP T4+R"}.get(r["policy"], f"SDP T{r['snn_timesteps']}")
+        name = {
+            "ann": "ANN",
+            "sdp+refiner": "SDP T4+R",
+            "sdp+low-noise": f"SDP T4/{args.low_noise_snn_timesteps}",
+        }
+        name = name.get(r["policy"], f"SDP T{r['snn_timesteps']}")
         print(
-            f"{r['size']:<8} {name:<7} {r['sampler']:<9} {r['p50_s']:8.3f} {r['p99_s']:8.3f} "
+            f"{r['size']:<8} {name:<9} {r['sampler']:<9} {r['p50_s']:8.3f} {r['p99_s']:8.3f} "
             f"{r['p50_ratio_to_ann']:6.2f}  {'yes' if r['fits_budget_p99'] else 'no'}"
         )
     print(f"wrote {args.output}")

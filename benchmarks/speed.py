@@ -48,7 +48,7 @@ SIZES = {"default": ((256, 512, 1024), 256), "small": ((64, 128, 256), 128)}
 NO_LEVERS = {"threshold_stagger": 0.0, "norm_over_time": False, "condition_skip": False}
 
 
-def make_policy(kind: str, dims, embed, device, snn_timesteps=4, gradient_checkpointing=False):
+def make_policy(kind: str, dims, embed, device, snn_timesteps=4, gradient_checkpointing=False, **sdp_fields):
     common = dict(
         input_features=dict(FEATURES),
         output_features=dict(ACTION),
@@ -66,7 +66,7 @@ def make_policy(kind: str, dims, embed, device, snn_timesteps=4, gradient_checkp
     else:
         levers = NO_LEVERS if kind == "sdp_no_levers" else {}
         policy = SpikingDiffusionPolicy(
-            SpikingDiffusionConfig(snn_timesteps=snn_timesteps, **levers, **common)
+            SpikingDiffusionConfig(snn_timesteps=snn_timesteps, **levers, **sdp_fields, **common)
         )
     return policy.to(device)
 

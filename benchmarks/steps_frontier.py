@@ -13,9 +13,9 @@ each (policy, sampler) pair is one point of its family's front. ``eval`` takes s
 (``lerobot-train``'s ``pretrained_model`` folders, or ``benchmarks.frontier --save``'s), and for
 each sampler:
 
-* prices a chunk of that many steps at fp32 and int8 (``benchmarks.frontier.denoiser_energy``:
+* prices a chunk of that many steps at fp32 and int8 (``benchmarks.frontier.policy_energy``:
   SDP's firing rates measured with that very sampler on ``--energy-samples`` dataset frames;
-  the ANN's MACs counted on its U-Net);
+  the ANN's MACs counted on its U-Net; an image policy's encoder included);
 * runs ``lerobot-eval`` with ``--policy.num_inference_steps`` at each env seed.
 
 A hybrid SDP (``refiner_path``) is priced and scored with its float refiner for the checkpoint's
@@ -74,13 +74,13 @@ def family(policy) -> str:
 def price(
     path: Path, steps: int, repo_id: str, root: str, samples: int, refiner_steps: int | None = None
 ) -> dict:
-    """``frontier.denoiser_energy`` of the policy at ``path`` for a chunk of DDIM-``steps``."""
+    """``frontier.policy_energy`` of the policy at ``path`` for a chunk of DDIM-``steps``."""
     from lerobot_sdp.energy.cli import load_batches
 
     policy = load_policy(path, steps, refiner_steps)
     preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(path))
     batch = load_batches(policy, preprocessor, repo_id, root, 1, samples, seed=0)[0]
-    energy = frontier.denoiser_energy(policy, policy.config, batch, steps)
+    energy = frontier.policy_energy(policy, policy.config, batch, steps)
     return {"family": family(policy), "down_dims": list(policy.config.down_dims), **energy}
 
 

@@ -61,6 +61,14 @@ class SpikingDiffusionConfig(DiffusionConfig):
 
     SDP fields:
         snn_timesteps: T_S, SNN timesteps per denoiser call (paper: 4; Table III ablates 1-8).
+        low_noise_snn_timesteps: T_S of the denoiser calls at diffusion timesteps
+            t < ``low_noise_below``, in training and at inference, where the noise is low and
+            the spike code's coarseness limits the chunk; the decoding block learns a weighted
+            sum over these steps of its own. A chunk's energy counts each step at its own T_S.
+            None: ``snn_timesteps`` at every t. Not in the paper.
+        low_noise_below: the diffusion timestep (of ``num_train_timesteps``) below which
+            ``low_noise_snn_timesteps`` applies; with DDIM-10 over 100 steps, 40 takes the last 4
+            of the 10 steps (t = 30, 20, 10, 0).
         lif_tau: membrane decay factor tau of Eq. 4, in [0, 1].
         lif_reset: ``"hard"`` (Eq. 4: a neuron that fired restarts from 0) or ``"soft"`` (its
             threshold is subtracted, so the charge above it carries into the next SNN step;
@@ -160,6 +168,8 @@ class SpikingDiffusionConfig(DiffusionConfig):
 
     # Spiking U-Net.
     snn_timesteps: int = 4
+    low_noise_snn_timesteps: int | None = None
+    low_noise_below: int = 40
     lif_tau: float = 0.25
     lif_reset: str = "hard"
     threshold_mode: str = "lcmt"
@@ -210,6 +220,14 @@ class SpikingDiffusionConfig(DiffusionConfig):
             self.drop_n_last_frames = self.horizon - self.n_action_steps - self.n_obs_steps + 1
         if not isinstance(self.snn_timesteps, int) or self.snn_timesteps < 1:
             raise ValueError(f"`snn_timesteps` must be an integer >= 1, got {self.snn_timesteps!r}.")
+        low_t = self.low_noise_snn_timesteps
+        if low_t is not None and (isinstance(low_t, bool) or not isinstance(low_t, int) or low_t < 1):
+            raise ValueError(f"`low_noise_snn_timesteps` must be an integer >= 1 or None, got {low_t!r}.")
+        if not 1 <= self.low_noise_below <= self.num_train_timesteps:
+            raise ValueError(
+                f"`low_noise_below` must lie in [1, num_train_timesteps={self.num_train_timesteps}], "
+                f"got {self.low_noise_below}."
+            )
         if not 0.0 <= self.lif_tau <= 1.0:
             raise ValueError(f"`lif_tau` must lie in [0, 1], got {self.lif_tau}.")
         if self.lif_reset not in RESETS:

@@ -107,7 +107,11 @@ def sdp_context(config, env=None) -> dict:
     return {
         "env_name": env_name,
         "env_flags": flags,
-        "snn_timesteps": config.snn_timesteps,
+        "snn_timesteps": (
+            f"{config.snn_timesteps} ({config.low_noise_snn_timesteps} at diffusion timesteps t < {config.low_noise_below})"
+            if config.low_noise_snn_timesteps is not None
+            else config.snn_timesteps
+        ),
         "thresholds": thresholds,
         "surrogate": config.surrogate,
         "down_dims": tuple(config.down_dims),

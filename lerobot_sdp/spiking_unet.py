@@ -248,14 +248,13 @@ class TemporalEncodingBlock(nn.Module):
     def __init__(self, action_dim: int, out_channels: int, config):
         super().__init__()
         k = config.kernel_size
-        self.snn_timesteps = config.snn_timesteps
         self.conv = Conv1d(action_dim, out_channels, k, padding=k // 2)
         self.norm = nn.GroupNorm(config.n_groups, out_channels)
         self.lif = make_lif(out_channels, config)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, snn_timesteps: int) -> Tensor:
         current = self.norm(self.conv(x))
-        return self.lif(current.unsqueeze(0).expand(self.snn_timesteps, *current.shape))
+        return self.lif(current.unsqueeze(0).expand(snn_timesteps, *current.shape))
 
 
 class TemporalDecodingBlock(nn.Module):
@@ -263,29 +262,42 @@ class TemporalDecodingBlock(nn.Module):
     membrane potential of a non-spiking last layer, of the same shape (``readout="membrane"``).
 
     A 1x1 conv per timestep (shared weights, T_S folded into the batch), then a learnable
-    weighted sum over T_S, initialised to the mean. With ``cond_dim`` (``condition_skip``) a
-    linear map of the float condition, one value per action dimension and horizon step,
-    started at zero, is added: the actions nearest in time are close to a linear function of
-    the observed state, which spikes carry to the output only coarsely.
+    weighted sum over T_S, initialised to the mean; calls at the low-noise T_S
+    (``low_noise_snn_timesteps``) have a weighted sum of their own. With ``cond_dim``
+    (``condition_skip``) a linear map of the float condition, one value per action dimension
+    and horizon step, started at zero, is added: the actions nearest in time are close to a
+    linear function of the observed state, which spikes carry to the output only coarsely.
     """
 
     def __init__(
-        self, in_channels: int, action_dim: int, snn_timesteps: int, cond_dim: int = 0, horizon: int = 0
+        self,
+        in_channels: int,
+        action_dim: int,
+        snn_timesteps: int,
+        cond_dim: int = 0,
+        horizon: int = 0,
+        low_noise_snn_timesteps: int | None = None,
     ):
         super().__init__()
         self.conv = Conv1d(in_channels, action_dim, 1)
         self.timestep_weights = nn.Parameter(torch.full((snn_timesteps,), 1.0 / snn_timesteps))
+        self.low_noise_timestep_weights = None
+        if low_noise_snn_timesteps is not None:
+            t = low_noise_snn_timesteps
+            self.low_noise_timestep_weights = nn.Parameter(torch.full((t,), 1.0 / t))
         self.condition_skip = None
         if cond_dim:
             self.condition_skip = nn.Linear(cond_dim, action_dim * horizon)
             nn.init.zeros_(self.condition_skip.weight)
             nn.init.zeros_(self.condition_skip.bias)
 
-    def forward(self, spikes: Tensor, skip: Tensor | None = None) -> Tensor:
-        """spikes (T, B, C0, H), skip = ``self.condition_skip(cond)`` (B, A * H) or None -> (B, A, H)."""
+    def forward(self, spikes: Tensor, skip: Tensor | None = None, low_noise: bool = False) -> Tensor:
+        """spikes (T, B, C0, H), skip = ``self.condition_skip(cond)`` (B, A * H) or None -> (B, A, H);
+        ``low_noise``: the call runs at the low-noise T_S, and takes its weighted sum."""
         t = spikes.shape[0]
         per_step = unfold_time(self.conv(fold_time(spikes)), t)
-        out = torch.einsum("t,tbal->bal", self.timestep_weights, per_step)
+        weights = self.low_noise_timestep_weights if low_noise else self.timestep_weights
+        out = torch.einsum("t,tbal->bal", weights, per_step)
         if self.condition_skip is None:
             return out
         return out + skip.view(out.shape[0], out.shape[1], -1)
@@ -350,6 +362,7 @@ class SpikingConditionalUnet1d(nn.Module):
             config.snn_timesteps,
             cond_dim if config.condition_skip else 0,
             config.horizon,
+            config.low_noise_snn_timesteps,
         )
 
         # every Linear that reads the condition, with its consumer and whether Mish comes first
@@ -414,10 +427,41 @@ class SpikingConditionalUnet1d(nn.Module):
         """MACs per sample of the condition's observation columns W_o o: one pass per action chunk."""
         return self.global_cond_dim * sum(linear.out_features for _, linear, _ in self._condition_maps)
 
+    def low_noise(self, timestep: Tensor) -> Tensor:
+        """Which of the (B,) diffusion timesteps run at ``low_noise_snn_timesteps`` (all False without it)."""
+        if self.config.low_noise_snn_timesteps is None:
+            return torch.zeros_like(timestep, dtype=torch.bool)
+        return timestep < self.config.low_noise_below
+
     def forward(self, x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
-        """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim)."""
+        """x (B, horizon, action_dim), timestep (B,), global_cond (B, global_cond_dim) -> (B, horizon, action_dim).
+
+        With ``low_noise_snn_timesteps``, a batch whose timesteps lie on both sides of
+        ``low_noise_below`` (a training batch) runs as two sub-batches, one per T_S.
+        """
         timestep = torch.as_tensor(timestep, device=x.device).expand(x.shape[0])
+        low = self.low_noise(timestep)
+        n_low = int(low.sum())
+        if 0 < n_low < len(low):
+            order = torch.cat([low.nonzero()[:, 0], (~low).nonzero()[:, 0]])
+            cond = (
+                [None, None]
+                if global_cond is None
+                else [global_cond[order[:n_low]], global_cond[order[n_low:]]]
+            )
+            out = torch.cat(
+                [
+                    self._denoise(x[order[:n_low]], timestep[order[:n_low]], cond[0], low_noise=True),
+                    self._denoise(x[order[n_low:]], timestep[order[n_low:]], cond[1], low_noise=False),
+                ]
+            )
+            return out[torch.argsort(order)]
+        return self._denoise(x, timestep, global_cond, low_noise=n_low > 0)
+
+    def _denoise(self, x: Tensor, timestep: Tensor, global_cond: Tensor | None, low_noise: bool) -> Tensor:
+        """One pass at one T_S: the low-noise one if ``low_noise``, else ``snn_timesteps``."""
         condition = self.condition(timestep, global_cond)
+        snn_timesteps = self.config.low_noise_snn_timesteps if low_noise else self.config.snn_timesteps
 
         # gradient_checkpointing, as LeRobot's U-Net: each residual block keeps only its input
         # spikes and recomputes its currents, spikes and membrane potentials in backward.
@@ -427,7 +471,7 @@ class SpikingConditionalUnet1d(nn.Module):
             film = condition[resnet]
             return checkpoint(resnet, spikes, film, use_reentrant=False) if use_gc else resnet(spikes, film)
 
-        spikes = self.encoder(x.transpose(1, 2))
+        spikes = self.encoder(x.transpose(1, 2), snn_timesteps)
         skips = []
         for resnet, resnet2, downsample in self.down_modules:
             spikes = block(resnet2, block(resnet, spikes))
@@ -438,7 +482,7 @@ class SpikingConditionalUnet1d(nn.Module):
         for resnet, resnet2, upsample in self.up_modules:
             spikes = torch.cat([spikes, skips.pop()], dim=2)
             spikes = upsample(block(resnet2, block(resnet, spikes)))
-        return self.decoder(self.final_conv(spikes), condition.get(self.decoder)).transpose(1, 2)
+        return self.decoder(self.final_conv(spikes), condition.get(self.decoder), low_noise).transpose(1, 2)
 
     def lif_nodes(self) -> list[tuple[str, LIFNode]]:
         """Every LIF layer with its qualified name, in forward order."""

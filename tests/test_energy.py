@@ -253,6 +253,36 @@ def test_presets_and_override():
         measure_energy(policy, _obs_batches(1), preset="7nm", progress=False)
 
 
+def test_low_noise_steps_are_counted_at_their_own_snn_timesteps():
+    """Every step at the low-noise T_S = 8 is priced as a T_S = 8 network with the same weights;
+    dense MACs stay per SNN timestep; a chunk with both kinds of step lies between the two."""
+    eight = _policy(snn_timesteps=8)
+    low = _policy(low_noise_snn_timesteps=8, low_noise_below=100)
+    weights = eight.state_dict()
+    key = next(k for k in weights if k.endswith("decoder.timestep_weights"))
+    weights[key.replace("timestep_weights", "low_noise_timestep_weights")] = weights.pop(key)
+    missing, unexpected = low.load_state_dict(weights, strict=False)
+    assert missing == [key] and not unexpected  # the T_S = 4 sum, which no step uses
+    torch.manual_seed(0)
+    want = measure_energy(eight, _obs_batches(1), progress=False)
+    torch.manual_seed(0)
+    got = measure_energy(low, _obs_batches(1), progress=False)
+    assert got.sops == pytest.approx(want.sops)
+    for g, w in zip(got.snn_layers, want.snn_layers, strict=True):
+        assert (g.name, g.macs, g.firing_rate) == (
+            w.name,
+            pytest.approx(w.macs),
+            pytest.approx(w.firing_rate),
+        )
+    four = measure_energy(_policy(), _obs_batches(1), progress=False)
+    assert [r.macs for r in four.snn_layers] == pytest.approx([r.macs for r in got.snn_layers])
+    mixed_policy = _policy(low_noise_snn_timesteps=8, low_noise_below=50)  # DDIM-3 over 100: t = 66, 33, 0
+    mixed_policy.load_state_dict(low.state_dict())
+    mixed = measure_energy(mixed_policy, _obs_batches(1), progress=False)
+    assert four.sops < mixed.sops < got.sops
+    assert len(mixed.snn_layers[1].firing_rate_per_timestep) == 4  # the calls at snn_timesteps
+
+
 def test_figures_and_json(tmp_path):
     report = measure_energy(_policy(), _obs_batches(1), progress=False)
     paths = save_figures(report, tmp_path)

@@ -99,3 +99,9 @@ def test_the_cards_eval_command_fits_the_checkpoints_env_and_features():
         .text
     )
     assert "--env.type=robosuite --env.task=PickPlaceCan --env.obs_type=environment_state_agent_pos" in text
+
+
+def test_the_card_gives_the_low_noise_snn_timesteps():
+    config = small_config(low_noise_snn_timesteps=8, low_noise_below=40)
+    text = SpikingDiffusionPolicy(config).generate_model_card("local/pusht", "sdp", None, None).text
+    assert "| SNN timesteps T_S | 4 (8 at diffusion timesteps t < 40) |" in text

@@ -67,6 +67,10 @@ def test_defaults_are_the_pusht_lowdim_recipe():
     "field, value, match",
     [
         ("snn_timesteps", 0, "snn_timesteps"),
+        ("low_noise_snn_timesteps", 0, r"`low_noise_snn_timesteps` must be an integer >= 1 or None, got 0"),
+        ("low_noise_snn_timesteps", True, r"`low_noise_snn_timesteps` must be an integer >= 1 or None"),
+        ("low_noise_below", 0, r"`low_noise_below` must lie in \[1, num_train_timesteps=100\], got 0"),
+        ("low_noise_below", 101, r"`low_noise_below` must lie in \[1, num_train_timesteps=100\], got 101"),
         ("lif_tau", 1.5, r"lif_tau.*\[0, 1\]"),
         ("lif_reset", "subtract", r"lif_reset.*hard"),
         ("threshold_mode", "adaptive", "threshold_mode"),

@@ -192,6 +192,47 @@ def test_all_lif_layers_run_for_snn_timesteps():
         assert torch.isfinite(out).all()
 
 
+def test_low_noise_timesteps_run_every_lif_layer_at_their_own_snn_timesteps():
+    unet, _ = _unet(low_noise_snn_timesteps=8, low_noise_below=40)
+    shapes = []
+    for _, lif in unet.lif_nodes():
+        lif.register_forward_pre_hook(lambda m, a: shapes.append(a[0].shape[0]))
+    x, _, cond = _inputs(batch=2)
+    for t, expected in ((39, 8), (0, 8), (40, 4), (99, 4)):
+        shapes.clear()
+        unet(x, torch.full((2,), t), cond)
+        assert set(shapes) == {expected}, t
+
+
+def test_a_batch_on_both_sides_of_low_noise_below_equals_its_samples_one_by_one():
+    """A training batch runs as two sub-batches, one per T_S; each sample's output lands back in place."""
+    unet, _ = _unet(low_noise_snn_timesteps=8, low_noise_below=40)
+    x, _, cond = _inputs(batch=5)
+    t = torch.tensor([10, 70, 39, 40, 5])
+    full = unet(x, t, cond)
+    for i in range(5):
+        assert torch.allclose(
+            full[i : i + 1], unet(x[i : i + 1], t[i : i + 1], cond[i : i + 1]), atol=1e-5
+        ), i
+    # the two T_S give different outputs: without the split every sample would run at one of them
+    same_t = unet(x, torch.full((5,), 10), cond)
+    assert not torch.allclose(full[1], same_t[1], atol=1e-3)
+    assert torch.allclose(full[0], same_t[0], atol=1e-5)
+
+
+def test_low_noise_calls_train_their_own_decoding_sum_and_the_others_do_not_touch_it():
+    unet, _ = _unet(low_noise_snn_timesteps=6, low_noise_below=40)
+    assert unet.decoder.low_noise_timestep_weights.shape == (6,)
+    x, _, cond = _inputs(batch=4)
+    unet(x, torch.tensor([80, 90, 50, 60]), cond).square().mean().backward()
+    assert unet.decoder.low_noise_timestep_weights.grad is None
+    assert unet.decoder.timestep_weights.grad.abs().sum() > 0
+    unet.zero_grad(set_to_none=True)
+    unet(x, torch.tensor([80, 10, 50, 0]), cond).square().mean().backward()
+    assert unet.decoder.low_noise_timestep_weights.grad.abs().sum() > 0
+    assert unet.decoder.timestep_weights.grad.abs().sum() > 0
+
+
 def test_same_input_same_output_no_state_between_calls():
     unet, _ = _unet()
     unet.eval()

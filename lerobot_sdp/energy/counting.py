@@ -96,7 +96,8 @@ class OperationCounter:
 
     Args:
         module: the network to count (e.g. ``policy.diffusion.unet``).
-        snn_timesteps: T_S, the leading fold of spike inputs (T_S x B rows).
+        snn_timesteps: T_S, the leading fold of spike inputs (T_S x B rows); set it before a
+            call that runs at another T_S, as ``batch_size``.
         spike_layers: names of the layers whose input is spikes (checked to be binary at run
             time); an empty set counts every layer as float (the ANN twin). ``None`` detects
             spikes by value, for toy networks only: a float input can be all 0/1 by chance
@@ -108,7 +109,8 @@ class OperationCounter:
         self.spike_layers = spike_layers
         self.batch_size = 1
         self.rows: dict[str, LayerCount] = {}
-        self._rate_sums: dict[str, Tensor] = {}
+        self._base_timesteps = snn_timesteps
+        self._rate_sums: dict[str, dict[int, tuple[Tensor, int]]] = {}  # name -> T_S -> (sum, calls)
         self._handles = []
         for name, layer in module.named_modules():
             if isinstance(layer, COUNTED_LAYERS):
@@ -134,7 +136,9 @@ class OperationCounter:
                 rates = x.detach().reshape(t, -1).float().mean(dim=1)  # psi per SNN timestep
                 row.macs += macs_call / (t * self.batch_size)
                 row.sops += spike_accumulates(layer, x.detach()) / self.batch_size
-                self._rate_sums[name] = self._rate_sums.get(name, 0) + rates
+                sums = self._rate_sums.setdefault(name, {})  # by T_S: a call's own T_S
+                total, calls = sums.get(t, (0, 0))
+                sums[t] = (total + rates, calls + 1)
             else:
                 row.macs += macs_call / self.batch_size
                 row.float_macs += macs_call / self.batch_size
@@ -147,11 +151,19 @@ class OperationCounter:
             h.remove()
 
     def results(self) -> list[LayerCount]:
-        """Rows averaged over the calls made (one call per layer per denoising step)."""
+        """Rows averaged over the calls made (one call per layer per denoising step). A layer's
+        firing rate is the mean over its calls of each call's mean over its SNN timesteps; the
+        per-timestep rates are those of the calls at the counter's own ``snn_timesteps`` (at the
+        most used T_S if no call ran at it)."""
         out = []
         for name, row in self.rows.items():
             n = row._calls
-            rates = self._rate_sums.get(name)
+            by_t = self._rate_sums.get(name)
+            rate = per_timestep = None
+            if by_t is not None:
+                rate = float(sum(total.mean() for total, _ in by_t.values()) / n)
+                total, calls = by_t.get(self._base_timesteps) or max(by_t.values(), key=lambda e: e[1])
+                per_timestep = (total / calls).tolist()
             out.append(
                 LayerCount(
                     name=name,
@@ -159,8 +171,8 @@ class OperationCounter:
                     macs=row.macs / n,
                     sops=row.sops / n,
                     float_macs=row.float_macs / n,
-                    firing_rate=None if rates is None else float(rates.mean() / n),
-                    firing_rate_per_timestep=None if rates is None else (rates / n).tolist(),
+                    firing_rate=rate,
+                    firing_rate_per_timestep=per_timestep,
                 )
             )
         return out

@@ -23,8 +23,9 @@ def save_figures(report: EnergyReport, out_dir: Path) -> list[Path]:
     spike_rows = [r for r in report.snn_layers if r.kind == "spike"]
 
     fig, ax = plt.subplots(figsize=(12, 4.5))
-    width = 0.8 / report.snn_timesteps
-    for t in range(report.snn_timesteps):
+    steps = len(spike_rows[0].firing_rate_per_timestep) if spike_rows else report.snn_timesteps
+    width = 0.8 / steps
+    for t in range(steps):
         ax.bar(
             [i + t * width for i in range(len(spike_rows))],
             [r.firing_rate_per_timestep[t] for r in spike_rows],

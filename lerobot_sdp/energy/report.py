@@ -253,8 +253,10 @@ def measure_energy(
     steps = policy.diffusion.num_inference_steps
     bar = tqdm(total=len(batches) * steps, unit="step", desc="Measuring firing rates", disable=not progress)
 
-    def track(module, args):
+    def track(module, args):  # args: the U-Net's (x, timestep, global_cond); a chunk's steps run one T_S each
         counter.batch_size = args[0].shape[0]
+        low_noise = bool(unet.low_noise(torch.as_tensor(args[1]).reshape(-1)[:1]).item())
+        counter.snn_timesteps = config.low_noise_snn_timesteps if low_noise else config.snn_timesteps
         bar.update(1)
 
     def step(module, args):  # a pre-hook's return value would replace the call's arguments
