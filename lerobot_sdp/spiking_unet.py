@@ -440,23 +440,20 @@ class SpikingConditionalUnet1d(nn.Module):
         ``low_noise_below`` (a training batch) runs as two sub-batches, one per T_S.
         """
         timestep = torch.as_tensor(timestep, device=x.device).expand(x.shape[0])
+        if self.config.low_noise_snn_timesteps is None:
+            return self._denoise(x, timestep, global_cond, low_noise=False)
         low = self.low_noise(timestep)
         n_low = int(low.sum())
-        if 0 < n_low < len(low):
-            order = torch.cat([low.nonzero()[:, 0], (~low).nonzero()[:, 0]])
-            cond = (
-                [None, None]
-                if global_cond is None
-                else [global_cond[order[:n_low]], global_cond[order[n_low:]]]
-            )
-            out = torch.cat(
-                [
-                    self._denoise(x[order[:n_low]], timestep[order[:n_low]], cond[0], low_noise=True),
-                    self._denoise(x[order[n_low:]], timestep[order[n_low:]], cond[1], low_noise=False),
-                ]
-            )
-            return out[torch.argsort(order)]
-        return self._denoise(x, timestep, global_cond, low_noise=n_low > 0)
+        if n_low in (0, len(low)):
+            return self._denoise(x, timestep, global_cond, low_noise=n_low > 0)
+        order = torch.cat([low.nonzero()[:, 0], (~low).nonzero()[:, 0]])
+
+        def part(index: Tensor, low_noise: bool) -> Tensor:
+            cond = None if global_cond is None else global_cond[index]
+            return self._denoise(x[index], timestep[index], cond, low_noise)
+
+        out = torch.cat([part(order[:n_low], True), part(order[n_low:], False)])
+        return out[torch.argsort(order)]
 
     def _denoise(self, x: Tensor, timestep: Tensor, global_cond: Tensor | None, low_noise: bool) -> Tensor:
         """One pass at one T_S: the low-noise one if ``low_noise``, else ``snn_timesteps``."""
