@@ -12,7 +12,8 @@ and the server answers one chunk of ``n_action_steps`` actions. The same checkpo
 with its processors gives ``n_action_steps`` actions by ``select_action`` on that frame, from the
 same noise (torch's seed before each). The check reports the largest difference between the two.
 
-Then the chunk latency at batch 1, encoder included, ``--chunks`` times: ``predict_action_chunk``
+Then the chunk latency at batch 1, encoder included, ``--chunks`` times: the policy's
+``predict_action_chunk_online`` (the server's call: one new frame, its history from the queues)
 alone and the served round trip (``SendObservations`` + ``GetActions``), p50 and p99 against the
 control budget ``n_action_steps / fps``. Time it on an idle machine.
 """
@@ -153,7 +154,7 @@ def latency(policy, pre, client: Client, frame: dict, image_key: str, chunks: in
     with torch.no_grad():
         for i in tqdm(range(chunks + 2), desc="chunk latency"):
             t0 = time.perf_counter()
-            policy.predict_action_chunk(batch)
+            policy.predict_action_chunk_online(batch)  # the server's call: history from the queues
             t1 = time.perf_counter()
             client.chunk(frame)
             t2 = time.perf_counter()
@@ -165,7 +166,7 @@ def latency(policy, pre, client: Client, frame: dict, image_key: str, chunks: in
         "budget_s": budget,
         **{
             f"{name}_{q}_s": percentile(times, int(q[1:]))
-            for name, times in (("predict_action_chunk", alone), ("served", served))
+            for name, times in (("predict_action_chunk_online", alone), ("served", served))
             for q in ("p50", "p99")
         },
     }
@@ -193,8 +194,8 @@ def main(argv: list[str] | None = None) -> None:
     if "latency" in result:
         lat = result["latency"]
         print(
-            f"chunk latency (budget {lat['budget_s']:.2f} s): predict_action_chunk p50 "
-            f"{lat['predict_action_chunk_p50_s']:.3f} s, p99 {lat['predict_action_chunk_p99_s']:.3f} s; "
+            f"chunk latency (budget {lat['budget_s']:.2f} s): predict_action_chunk_online p50 "
+            f"{lat['predict_action_chunk_online_p50_s']:.3f} s, p99 {lat['predict_action_chunk_online_p99_s']:.3f} s; "
             f"served p50 {lat['served_p50_s']:.3f} s, p99 {lat['served_p99_s']:.3f} s"
         )
     print(f"wrote {args.output}")

@@ -435,9 +435,12 @@ def test_the_image_recipe_trains_the_spiking_encoder_and_evaluates_on_pixels(tmp
     assert 0 < sdp["observation encoder"] < ann["observation encoder"]
     assert "whole policy per action chunk" in log
     # served by lerobot-sdp-policy-server to a client whose camera is renamed onto observation.image
-    served = serve_check.check(str(model_dir), f"local/{data.name}", str(data), starts=2)
+    served = serve_check.check(str(model_dir), f"local/{data.name}", str(data), starts=2, chunks=2)
     assert [r["frame"] for r in served["frames"]] == [0, 59]  # first and last of 2 x 30
     assert served["max_abs_diff"] < 1e-3, served  # pixels: the same actions as select_action's
+    latency = served["latency"]  # timed as the server runs a chunk: one new frame, history queued
+    assert 0 < latency["predict_action_chunk_online_p50_s"] <= latency["predict_action_chunk_online_p99_s"]
+    assert 0 < latency["served_p50_s"] <= latency["served_p99_s"]
 
 
 @pytest.mark.parametrize(
