@@ -147,7 +147,10 @@ def main(argv: list[str] | None = None) -> None:
                     else {}
                 ),
                 **(
-                    {"low_noise_snn_timesteps": args.low_noise_snn_timesteps, "low_noise_below": 40}
+                    {
+                        "low_noise_snn_timesteps": args.low_noise_snn_timesteps,
+                        "low_noise_below": policy.config.low_noise_below,
+                    }
                     if kind == "sdp+low-noise"
                     else {}
                 ),
