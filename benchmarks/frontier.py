@@ -174,13 +174,15 @@ def lerobot_eval(
     ``env_seed`` into ``out``, or the ones already there.
     ``tool``: the command that takes ``lerobot-eval``'s arguments (default: ``lerobot-eval``);
     ``flags``: more of its arguments (e.g. ``--policy.refiner_steps=0``)."""
-    features = json.loads((Path(policy) / "config.json").read_text())["input_features"]
-    keypoints = "observation.environment_state" in features
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_sdp.model_card import env_flags
+
+    _, env = env_flags(PreTrainedConfig.from_pretrained(policy))  # the obs_type of its inputs
     command = [
         *(tool or [str(Path(sys.executable).parent / "lerobot-eval")]),
         f"--policy.path={policy}",
-        "--env.type=pusht",
-        f"--env.obs_type={'environment_state_agent_pos' if keypoints else 'pixels_agent_pos'}",
+        *env.split(),
         f"--eval.n_episodes={episodes}",
         f"--eval.batch_size={episodes}",
         "--eval.use_async_envs=false",
