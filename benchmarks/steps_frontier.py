@@ -7,6 +7,8 @@
         --samplers DDIM-2 DDIM-4 DDIM-6 DDIM-10 --env-seeds 1000 2000 3000 --episodes 100
     python -m benchmarks.steps_frontier plot benchmarks/results/steps_frontier/*.json \\
         --output benchmarks/results/steps_frontier/steps_frontier.png
+    python -m benchmarks.steps_frontier trend benchmarks/results/budget_trend/*.json \\
+        --output benchmarks/results/budget_trend/budget_trend.png
 
 A policy's energy per action chunk falls with its denoising steps as fast as with its width, so
 each (policy, sampler) pair is one point of its family's front. ``eval`` takes saved policies
@@ -23,7 +25,10 @@ A hybrid SDP (``refiner_path``) is priced and scored with its float refiner for 
 
 The record is written after every evaluation, so a stopped run resumes where it stopped.
 ``plot`` draws coverage and success against energy, one point per (policy, sampler) with its
-mean and range over env seeds, and each family's Pareto front over all its points.
+mean and range over env seeds, and each family's Pareto front over all its points. ``trend``
+draws coverage and success against ``lerobot-train``'s steps (each record names the steps and
+seed the policy was trained with), a point per (family, widths, steps): the mean over training
+seeds, its bar their range.
 """
 
 import argparse
@@ -84,6 +89,16 @@ def price(
     return {"family": family(policy), "down_dims": list(policy.config.down_dims), **energy}
 
 
+def training(path: Path) -> dict | None:
+    """The steps, seed and batch size that ``lerobot-train`` trained the policy at ``path`` with
+    (its ``train_config.json``); None for a policy saved otherwise."""
+    config = path / "train_config.json"
+    if not config.is_file():
+        return None
+    train = json.loads(config.read_text())
+    return {k: train.get(k) for k in ("steps", "seed", "batch_size")}
+
+
 def evaluate(args) -> None:
     record = json.loads(args.record.read_text()) if args.record.is_file() else {"policies": []}
     args.record.parent.mkdir(parents=True, exist_ok=True)
@@ -97,7 +112,14 @@ def evaluate(args) -> None:
                 f"--policy {spec!r}: give NAME=FOLDER, a folder with a saved policy's config.json"
             )
         entry = by_name.setdefault(
-            name, {"name": name, "path": path, "refiner_steps": args.refiner_steps, "samplers": {}}
+            name,
+            {
+                "name": name,
+                "path": path,
+                "refiner_steps": args.refiner_steps,
+                "training": training(Path(path)),
+                "samplers": {},
+            },
         )
         if entry not in record["policies"]:
             record["policies"].append(entry)
@@ -165,6 +187,87 @@ def rows(paths: list[Path]) -> list[dict]:
     return sorted(out, key=lambda r: (r["family"], r["energy_uJ_per_chunk"]["fp32-45nm"]))
 
 
+def trend(paths: list[Path], sampler: str) -> list[dict]:
+    """One row per (family, widths, training steps) at ``sampler``: each training seed's coverage
+    and success (mean over its env seeds), and their mean and range over training seeds."""
+    groups = {}
+    for path in paths:
+        for entry in json.loads(Path(path).read_text()).get("policies", []):
+            point = entry["samplers"].get(sampler)
+            if not point or not point.get("closed_loop"):
+                continue
+            train = entry.get("training")
+            if train is None:
+                raise SystemExit(f"{path}: {entry['name']!r} records no lerobot-train steps and seed")
+            key = (point["family"], tuple(point["down_dims"]), train["steps"])
+            group = groups.setdefault(key, {"energy": point["energy_uJ_per_chunk"], "seeds": {}})
+            if train["seed"] in group["seeds"]:
+                raise SystemExit(
+                    f"{path}: {entry['name']!r}: a second {key} policy of training seed {train['seed']}"
+                )
+            runs = list(point["closed_loop"].values())
+            group["seeds"][train["seed"]] = {
+                "coverage": sum(r["coverage"] for r in runs) / len(runs),
+                "success": sum(r["success"] for r in runs) / len(runs),
+                "episodes": sum(r["n_episodes"] for r in runs),
+                "env_seeds": sorted(point["closed_loop"]),
+            }
+    rows = []
+    for (fam, widths, steps), group in sorted(groups.items()):
+        seeds = group["seeds"]
+        row = {"family": fam, "down_dims": list(widths), "train_steps": steps, "train_seeds": seeds}
+        for metric in ("coverage", "success"):
+            values = [s[metric] for s in seeds.values()]
+            row[metric] = sum(values) / len(values)
+            row[f"{metric}_range"] = [min(values), max(values)]
+        row["energy_uJ_per_chunk"] = group["energy"]
+        rows.append(row)
+    return rows
+
+
+def plot_trend(rows: list[dict], path: Path, sampler: str) -> None:
+    """Coverage and success against training steps, a line per (family, widths): the mean over
+    training seeds, its bar their range, each seed a faint dot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    lines = sorted({(r["family"], tuple(r["down_dims"])) for r in rows})
+    for ax, metric in zip(axes, ("coverage", "success"), strict=True):
+        for fam, widths in lines:
+            color = frontier.COLORS.get(fam, "black")
+            members = sorted(
+                (r for r in rows if (r["family"], tuple(r["down_dims"])) == (fam, widths)),
+                key=lambda r: r["train_steps"],
+            )
+            xs, ys = [r["train_steps"] for r in members], [r[metric] for r in members]
+            lo = [y - r[f"{metric}_range"][0] for y, r in zip(ys, members, strict=True)]
+            hi = [r[f"{metric}_range"][1] - y for y, r in zip(ys, members, strict=True)]
+            ax.errorbar(xs, ys, yerr=[lo, hi], fmt="o-", color=color, capsize=3, label=f"{fam} {widths}")
+            for r in members:
+                values = [s[metric] for s in r["train_seeds"].values()]
+                ax.plot([r["train_steps"]] * len(values), values, ".", color=color, alpha=0.35)
+        ax.set_xscale("log")
+        ticks = sorted({r["train_steps"] for r in rows})
+        ax.set_xticks(ticks, [f"{t // 1000}k" if t % 1000 == 0 else str(t) for t in ticks])
+        ax.minorticks_off()
+        ax.set_xlabel("lerobot-train steps (log)")
+        ax.set_title(f"{frontier.METRICS[metric][0]}, {sampler}", fontsize=9)
+        ax.grid(alpha=0.3)
+    seeds = sorted({s for r in rows for s in r["train_seeds"]})
+    episodes = sorted({s["episodes"] for r in rows for s in r["train_seeds"].values()})
+    axes[0].legend(fontsize=7)
+    fig.suptitle(
+        f"Push-T against training budget; points: mean over training seeds {', '.join(map(str, seeds))} "
+        f"({'/'.join(map(str, episodes))} episodes each), bars: their range, dots: each seed",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.steps_frontier", description=__doc__.split("\n\n")[0]
@@ -188,6 +291,10 @@ def main(argv: list[str] | None = None) -> None:
     pl = sub.add_parser("plot", help="coverage and success against energy, each family's front")
     pl.add_argument("records", nargs="+", type=Path)
     pl.add_argument("--output", type=Path, required=True, help="the figure; its .json beside it")
+    tr = sub.add_parser("trend", help="coverage and success against training steps, over training seeds")
+    tr.add_argument("records", nargs="+", type=Path)
+    tr.add_argument("--sampler", default="DDIM-10", choices=SAMPLERS)
+    tr.add_argument("--output", type=Path, required=True, help="the figure; its .json beside it")
     args = parser.parse_args(argv)
     if args.command == "eval":
         if args.episodes < 1:
@@ -198,6 +305,21 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(
             f"--output {args.output}: its .json would overwrite the record it reads; name it otherwise"
         )
+    if args.command == "trend":
+        table = trend(args.records, args.sampler)
+        for r in table:
+            print(
+                f"{r['family']} {tuple(r['down_dims'])} {r['train_steps']} steps, training seeds "
+                f"{sorted(r['train_seeds'])}: coverage {r['coverage']:.3f} [{r['coverage_range'][0]:.3f}, "
+                f"{r['coverage_range'][1]:.3f}], success {r['success']:.1%} [{r['success_range'][0]:.0%}, "
+                f"{r['success_range'][1]:.0%}]"
+            )
+        plot_trend(table, args.output, args.sampler)
+        args.output.with_suffix(".json").write_text(
+            json.dumps({"sources": [str(p) for p in args.records], "rows": table}, indent=2)
+        )
+        print(f"wrote {args.output} and {args.output.with_suffix('.json')}")
+        return
     table = rows(args.records)
     seeds = sorted({s for r in table for s in r["env_seeds"]})
     title = (
