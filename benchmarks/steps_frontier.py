@@ -236,19 +236,20 @@ def plot_trend(rows: list[dict], path: Path, sampler: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     lines = sorted({(r["family"], tuple(r["down_dims"])) for r in rows})
     for ax, metric in zip(axes, ("coverage", "success"), strict=True):
-        for fam, widths in lines:
+        for k, (fam, widths) in enumerate(lines):
             color = frontier.COLORS.get(fam, "black")
             members = sorted(
                 (r for r in rows if (r["family"], tuple(r["down_dims"])) == (fam, widths)),
                 key=lambda r: r["train_steps"],
             )
-            xs, ys = [r["train_steps"] for r in members], [r[metric] for r in members]
+            shift = 1 + 0.04 * (k - (len(lines) - 1) / 2)  # side by side at each budget (log axis)
+            xs, ys = [r["train_steps"] * shift for r in members], [r[metric] for r in members]
             lo = [y - r[f"{metric}_range"][0] for y, r in zip(ys, members, strict=True)]
             hi = [r[f"{metric}_range"][1] - y for y, r in zip(ys, members, strict=True)]
             ax.errorbar(xs, ys, yerr=[lo, hi], fmt="o-", color=color, capsize=3, label=f"{fam} {widths}")
             for r in members:
                 values = [s[metric] for s in r["train_seeds"].values()]
-                ax.plot([r["train_steps"]] * len(values), values, ".", color=color, alpha=0.35)
+                ax.plot([r["train_steps"] * shift] * len(values), values, ".", color=color, alpha=0.35)
         ax.set_xscale("log")
         ticks = sorted({r["train_steps"] for r in rows})
         ax.set_xticks(ticks, [f"{t // 1000}k" if t % 1000 == 0 else str(t) for t in ticks])
@@ -266,6 +267,7 @@ def plot_trend(rows: list[dict], path: Path, sampler: str) -> None:
     )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> None:
