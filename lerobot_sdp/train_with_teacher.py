@@ -6,12 +6,12 @@
 Five stages, each a LeRobot tool or this package's, each skipped when its result is already there:
 
 1. ``lerobot-train`` the ANN: LeRobot's ``diffusion`` policy with SDP's recipe (``--config_path``)
-   for every field the two share, so it fits as SDP's teacher and warm start; with
-   ``--refiner_down_dims``, also the same ANN at those widths (``refiner/``);
+   for every field the two share, so it fits as SDP's teacher and warm start; then the same ANN
+   at ``--refiner_down_dims`` (default ``half``: half of each of the ANN's widths), ``refiner/``;
 2. ``lerobot-train`` SDP from the ANN's weights (``init_from``), with the ANN as its teacher
-   (``teacher_path``) and a spike budget (``spike_rate_weight``, ``spike_rate_target``); with
-   ``--refiner_down_dims``, the narrower ANN as its float refiner for the last ``refiner_steps``
-   denoising steps (``refiner_path``: a hybrid);
+   (``teacher_path``), a spike budget (``spike_rate_weight``, ``spike_rate_target``), and the
+   narrower ANN as its float refiner for the last ``refiner_steps`` (2) denoising steps
+   (``refiner_path``): a hybrid. ``--refiner_down_dims=none`` trains SDP alone, a pure SNN;
 3. ``lerobot-eval`` both, with their own sampler (DDIM-10 by default);
 4. ``lerobot-sdp-energy`` on SDP, which also prices the ANN U-Net of the same widths;
 5. one comparison table (``comparison.md``, ``comparison.json``) and figure (``comparison.png``).
@@ -92,6 +92,21 @@ def ann_recipe(sdp_recipe: dict) -> dict:
     recipe["policy"] = {"type": "diffusion", **policy}
     recipe["job_name"] = f"{recipe.get('job_name', 'sdp')}_ann"
     return recipe
+
+
+def refiner_widths(widths: str, ann: Path) -> str:
+    """The refiner's ``down_dims`` as a flag value: ``widths`` itself, or for ``half`` half of
+    each of the trained ANN's (``ann``, SDP's warm start: SDP's own widths)."""
+    if widths != "half":
+        return widths
+    config = json.loads((ann / "config.json").read_text())
+    half = [d // 2 for d in config["down_dims"]]
+    if any(d % 2 or d // 2 % config["n_groups"] for d in config["down_dims"]):
+        raise ValueError(
+            f"--refiner_down_dims=half: half of the ANN's down_dims {config['down_dims']} is {half}, which "
+            f"`n_groups`={config['n_groups']} does not divide; name the widths, e.g. --refiner_down_dims=[32,64,128]"
+        )
+    return json.dumps(half).replace(" ", "")
 
 
 def route_flags(extra: list[str]) -> dict[str, list[str]]:
@@ -396,17 +411,22 @@ def parse_args(argv: list[str] | None):
     parser.add_argument("--eval_episodes", type=int, default=None, help="default: the budget's (cpu: 50)")
     parser.add_argument(
         "--refiner_down_dims",
-        default=None,
-        help="e.g. [32,64,128]: also train the ANN at these widths, SDP's float refiner for its last steps",
+        default="half",
+        help="the widths of the ANN trained as SDP's float refiner for its last denoising steps: "
+        "'half' (default) halves the ANN's, [32,64,128] names them, 'none' trains SDP alone (a pure SNN)",
     )
     args, extra = parser.parse_known_args(argv)
-    if args.refiner_down_dims is not None:
+    if args.refiner_down_dims == "none":
+        args.refiner_down_dims = None
+    elif args.refiner_down_dims != "half":
         try:
             dims = json.loads(args.refiner_down_dims)
         except ValueError:
             dims = None
         if not (isinstance(dims, list) and dims and all(type(d) is int and d > 0 for d in dims)):
-            parser.error(f"--refiner_down_dims {args.refiner_down_dims}: give the widths as [32,64,128]")
+            parser.error(
+                f"--refiner_down_dims {args.refiner_down_dims}: give the widths as [32,64,128], or half, or none"
+            )
         args.refiner_down_dims = json.dumps(dims).replace(" ", "")
     if args.config_path is None:
         found = find_default_config()
@@ -452,8 +472,15 @@ def run(argv: list[str] | None = None) -> dict:
     ann = finished_checkpoint(out / "ann")
     sdp_flags = [f"--policy.{k}={v}" for k, v in SDP_RECIPE.items()]
     sdp_flags += [f"--policy.init_from={ann}", f"--policy.teacher_path={ann}"]
-    if args.refiner_down_dims is not None:
-        widths = [*routes["ann"], f"--policy.down_dims={args.refiner_down_dims}"]
+    begun = out / "sdp" / "checkpoints" / "last" / "pretrained_model" / "config.json"
+    if (
+        args.refiner_down_dims is not None
+        and begun.is_file()
+        and not json.loads(begun.read_text()).get("refiner_path")
+    ):
+        print(f"[1/5] refiner: none, SDP began without one and resumes so ({begun.parent})", flush=True)
+    elif args.refiner_down_dims is not None:
+        widths = [*routes["ann"], f"--policy.down_dims={refiner_widths(args.refiner_down_dims, ann)}"]
         recipe.train("refiner", out / "ann_recipe.json", widths, "[1/5]")
         sdp_flags.append(f"--policy.refiner_path={finished_checkpoint(out / 'refiner')}")
     sdp_flags += routes["sdp"]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_sdp.train_with_teacher import ann_recipe, main, route_flags
+from lerobot_sdp.train_with_teacher import ann_recipe, main, parse_args, refiner_widths, route_flags
 
 from .conftest import make_tiny_pusht_dataset
 
@@ -49,10 +49,10 @@ def _recipe(data: Path, out: Path, *extra: str) -> str:
 
 @pytest.mark.slow
 def test_one_command_trains_both_evaluates_both_and_resumes(tmp_path):
-    """With the hybrid's refiner too (``--refiner_down_dims``), so one run covers every stage."""
+    """The default is the hybrid: the refiner at half the ANN's (16, 32, 64) is trained too."""
     data = make_tiny_pusht_dataset(tmp_path / "tiny")
     out = tmp_path / "recipe"
-    hybrid = ["--refiner_down_dims=[8, 16, 32]", "--sdp.refiner_steps=1"]
+    hybrid = ["--sdp.refiner_steps=1"]
     log = _recipe(data, out, *hybrid)
     result = json.loads((out / "comparison.json").read_text())
     ann, sdp = result["policies"]["ann"], result["policies"]["sdp"]
@@ -151,4 +151,20 @@ def test_a_dataset_root_that_is_not_there_is_named_before_anything_runs(tmp_path
     assert "take the form --name=value" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--dataset.repo_id=local/x", "--refiner_down_dims=32,64"])
-    assert "--refiner_down_dims 32,64: give the widths as [32,64,128]" in capsys.readouterr().err
+    assert (
+        "--refiner_down_dims 32,64: give the widths as [32,64,128], or half, or none"
+        in capsys.readouterr().err
+    )
+
+
+def test_the_refiner_is_half_the_anns_widths_unless_named_or_none(tmp_path):
+    args, _ = parse_args(["--dataset.repo_id=local/x"])
+    assert args.refiner_down_dims == "half"
+    assert parse_args(["--dataset.repo_id=local/x", "--refiner_down_dims=none"])[0].refiner_down_dims is None
+    named = parse_args(["--dataset.repo_id=local/x", "--refiner_down_dims=[24, 48]"])[0].refiner_down_dims
+    assert named == "[24,48]" and refiner_widths(named, tmp_path) == "[24,48]"
+    (tmp_path / "config.json").write_text(json.dumps({"down_dims": [64, 128, 256], "n_groups": 8}))
+    assert refiner_widths("half", tmp_path) == "[32,64,128]"
+    (tmp_path / "config.json").write_text(json.dumps({"down_dims": [24, 48, 96], "n_groups": 8}))
+    with pytest.raises(ValueError, match=r"half of the ANN's down_dims \[24, 48, 96\] is \[12, 24, 48\]"):
+        refiner_widths("half", tmp_path)
