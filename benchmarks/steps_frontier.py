@@ -24,8 +24,10 @@ A hybrid SDP (``refiner_path``) is priced and scored with its float refiner for 
 ``refiner_steps``, or ``--refiner-steps`` (0: SDP alone, from the same checkpoint).
 
 The record is written after every evaluation, so a stopped run resumes where it stopped.
-``plot`` draws coverage and success against energy, one point per (policy, sampler) with its
-mean and range over env seeds, and each family's Pareto front over all its points. ``trend``
+``plot`` draws coverage and success against energy, and each family's Pareto front over all
+its points: a point per (family, widths, steps, sampler) over the training seeds its records
+name (``training``), else per (policy, sampler); its mean over env seeds (then training seeds),
+its bar the range of the scores behind it. ``trend``
 draws coverage and success against ``lerobot-train``'s steps (each record names the steps and
 seed the policy was trained with), a point per (family, widths, steps): the mean over training
 seeds, its bar their range.
@@ -159,30 +161,58 @@ def evaluate(args) -> None:
 
 
 def rows(paths: list[Path]) -> list[dict]:
-    """One row per (policy, sampler), and per point of a ``benchmarks.research.hybrid_screen``
-    record: energy, and coverage and success over env seeds (mean, range)."""
-    points = []
+    """One row per point: energy, and coverage and success as means, with their range over the
+    scores behind them (one per policy and env seed). A policy that records its ``lerobot-train`` steps and seed
+    (``training``) is one training seed of the point of its family, widths and steps at each
+    sampler: the mean over its env seeds, then over the training seeds. Any other policy, and each
+    point of a ``benchmarks.research.hybrid_screen`` record, is a point of its own."""
+    groups = {}
     for path in paths:
         record = json.loads(Path(path).read_text())
+        points = []
         for entry in record.get("policies", []):
-            points += [{"name": f"{entry['name']} {s}", **p} for s, p in entry["samplers"].items()]
-        points += record.get("points", [])
+            for sampler, point in entry["samplers"].items():
+                train = entry.get("training")
+                # a refiner's MACs name its widths; a hybrid at refiner_steps=0 is SDP alone
+                refiner = point.get("refiner_steps") or None
+                if refiner:
+                    refiner = (refiner, point["refiner_macs_per_chunk"])
+                key = (
+                    (point["family"], tuple(point["down_dims"]), train["steps"], sampler, refiner)
+                    if train
+                    else (f"{entry['name']} {sampler}",)
+                )
+                points.append((key, train["seed"] if train else None, entry["path"], point))
+        points += [((p["name"],), None, None, p) for p in record.get("points", [])]
+        for key, seed, policy, point in points:
+            group = groups.setdefault(key, {"point": point, "seeds": {}})
+            cell = group["seeds"].setdefault(seed, {"path": policy, "runs": {}})
+            if cell["path"] != policy:
+                raise SystemExit(
+                    f"{path}: {policy} is a second policy of training seed {seed} at {key}; "
+                    f"the first is {cell['path']}"
+                )
+            for env_seed, run in point.get("closed_loop", {}).items():  # one policy's env seeds, pooled
+                cell["runs"].setdefault(env_seed, run)
     out = []
-    for point in points:
-        runs = list(point.get("closed_loop", {}).values())
-        if not runs:
+    for key, group in groups.items():
+        seeds = {seed: cell for seed, cell in group["seeds"].items() if cell["runs"]}
+        if not seeds:
             continue
+        trained = len(key) > 1
         row = {
-            "name": point["name"],
-            "family": point["family"],
-            "energy_uJ_per_chunk": point["energy_uJ_per_chunk"],
-            "env_seeds": sorted(point["closed_loop"]),
-            "closed_loop_episodes": sum(r["n_episodes"] for r in runs),
+            "name": f"{key[0]} {key[1]} {key[3]}" if trained else key[0],
+            "family": group["point"]["family"],
+            "energy_uJ_per_chunk": group["point"]["energy_uJ_per_chunk"],
+            "train_seeds": sorted(seeds) if trained else None,
+            "env_seeds": sorted({e for cell in seeds.values() for e in cell["runs"]}),
+            "closed_loop_episodes": sum(r["n_episodes"] for c in seeds.values() for r in c["runs"].values()),
         }
         for metric in ("coverage", "success"):
-            values = [r[metric] for r in runs]
-            row[metric] = sum(values) / len(values)
-            row[f"{metric}_range"] = [min(values), max(values)]
+            per_seed = [sum(r[metric] for r in c["runs"].values()) / len(c["runs"]) for c in seeds.values()]
+            scores = [r[metric] for c in seeds.values() for r in c["runs"].values()]
+            row[metric] = sum(per_seed) / len(per_seed)
+            row[f"{metric}_range"] = [min(scores), max(scores)]
         out.append(row)
     return sorted(out, key=lambda r: (r["family"], r["energy_uJ_per_chunk"]["fp32-45nm"]))
 
@@ -324,9 +354,11 @@ def main(argv: list[str] | None = None) -> None:
         return
     table = rows(args.records)
     seeds = sorted({s for r in table for s in r["env_seeds"]})
+    train_seeds = sorted({s for r in table for s in r["train_seeds"] or []})
     title = (
-        f"Push-T, each policy at DDIM-2/4/6/10; points: mean over env seeds {', '.join(seeds)}, "
-        "bars: their range (one training seed each); lines: each family's Pareto front"
+        f"Push-T, each policy at DDIM-2/4/6/10; points: mean over env seeds {', '.join(seeds)}"
+        + (f" and training seeds {', '.join(map(str, train_seeds))}" if train_seeds else "")
+        + ", bars: the range of their scores per env seed; lines: each family's Pareto front"
     )
     frontier.plot(table, args.output, title, ["coverage", "success"], sampler="DDIM-2 to 10")
     args.output.with_suffix(".json").write_text(
