@@ -160,6 +160,10 @@ def evaluate(args) -> None:
                 args.record.write_text(json.dumps(record, indent=2, default=str))  # resumable
 
 
+def short_name(family: str) -> str:
+    return {"ANN (LeRobot diffusion)": "ANN", "SDP + float refiner": "hybrid"}.get(family, "SDP")
+
+
 def rows(paths: list[Path]) -> list[dict]:
     """One row per point: energy, and coverage and success as means, with their range over the
     scores behind them (one per policy and env seed). A policy that records its ``lerobot-train`` steps and seed
@@ -186,7 +190,9 @@ def rows(paths: list[Path]) -> list[dict]:
         points += [((p["name"],), None, None, p) for p in record.get("points", [])]
         for key, seed, policy, point in points:
             group = groups.setdefault(key, {"point": point, "seeds": {}})
-            cell = group["seeds"].setdefault(seed, {"path": policy, "runs": {}})
+            cell = group["seeds"].setdefault(
+                seed, {"path": policy, "runs": {}, "energy": point["energy_uJ_per_chunk"]}
+            )
             if cell["path"] != policy:
                 raise SystemExit(
                     f"{path}: {policy} is a second policy of training seed {seed} at {key}; "
@@ -201,9 +207,12 @@ def rows(paths: list[Path]) -> list[dict]:
             continue
         trained = len(key) > 1
         row = {
-            "name": f"{key[0]} {key[1]} {key[3]}" if trained else key[0],
+            "name": f"{short_name(key[0])} ({','.join(map(str, key[1]))}) {key[3]}" if trained else key[0],
             "family": group["point"]["family"],
-            "energy_uJ_per_chunk": group["point"]["energy_uJ_per_chunk"],
+            "energy_uJ_per_chunk": {  # a spiking policy's firing rates, so its energy, vary by seed
+                preset: sum(c["energy"][preset] for c in seeds.values()) / len(seeds)
+                for preset in group["point"]["energy_uJ_per_chunk"]
+            },
             "train_seeds": sorted(seeds) if trained else None,
             "env_seeds": sorted({e for cell in seeds.values() for e in cell["runs"]}),
             "closed_loop_episodes": sum(r["n_episodes"] for c in seeds.values() for r in c["runs"].values()),
