@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> None:
     record = json.loads(args.record.read_text()) if args.record.is_file() else {"points": []}
     record.setdefault("provenance", provenance())
     args.record.parent.mkdir(parents=True, exist_ok=True)
-    sdp = price(args.sdp, STEPS, args.repo_id, args.root, frontier.ENERGY_SAMPLES)
+    # refiner_steps=0: a hybrid checkpoint is screened as SDP alone plus the refiner named here
+    sdp = price(args.sdp, STEPS, args.repo_id, args.root, frontier.ENERGY_SAMPLES, refiner_steps=0)
     for spec in args.refiner:
         name, _, path = spec.partition("=")
         ann = price(Path(path), STEPS, args.repo_id, args.root, frontier.ENERGY_SAMPLES)
@@ -68,7 +69,13 @@ def main(argv: list[str] | None = None) -> None:
                 swap = [sys.executable, "-m", "benchmarks.research.denoiser_swap_eval", "--ann", path]
                 swap += ["--ann-below", str(below), "--"]
                 point["closed_loop"][str(env_seed)] = frontier.lerobot_eval(
-                    args.sdp, STEPS, env_seed, args.episodes, out, tool=swap
+                    args.sdp,
+                    STEPS,
+                    env_seed,
+                    args.episodes,
+                    out,
+                    tool=swap,
+                    flags=("--policy.refiner_steps=0",),
                 )
                 print(f"{label}: env seed {env_seed}: {point['closed_loop'][str(env_seed)]}", flush=True)
                 args.record.write_text(json.dumps(record, indent=2))
