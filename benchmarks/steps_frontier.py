@@ -27,10 +27,9 @@ The record is written after every evaluation, so a stopped run resumes where it 
 ``plot`` draws coverage and success against energy, and each family's Pareto front over all
 its points: a point per (family, widths, steps, sampler) over the training seeds its records
 name (``training``), else per (policy, sampler); its mean over env seeds (then training seeds),
-its bar the range of the scores behind it. ``trend``
-draws coverage and success against ``lerobot-train``'s steps (each record names the steps and
-seed the policy was trained with), a point per (family, widths, steps): the mean over training
-seeds, its bar their range.
+its bar the range of the scores behind it. ``trend`` draws coverage and success against
+``lerobot-train``'s steps (each record names the steps and seed the policy was trained with), a
+point per (family, widths, steps): the mean over training seeds, its bar their range.
 """
 
 import argparse
@@ -166,10 +165,10 @@ def short_name(family: str) -> str:
 
 def rows(paths: list[Path]) -> list[dict]:
     """One row per point: energy, and coverage and success as means, with their range over the
-    scores behind them (one per policy and env seed). A policy that records its ``lerobot-train`` steps and seed
-    (``training``) is one training seed of the point of its family, widths and steps at each
-    sampler: the mean over its env seeds, then over the training seeds. Any other policy, and each
-    point of a ``benchmarks.research.hybrid_screen`` record, is a point of its own."""
+    scores behind them (one per policy and env seed). A policy that records its ``lerobot-train``
+    steps and seed (``training``) is one training seed of the point of its family, widths and
+    steps at each sampler: the mean over its env seeds, then over the training seeds. Any other
+    policy, and each point of a ``benchmarks.research.hybrid_screen`` record, is a point of its own."""
     groups = {}
     for path in paths:
         record = json.loads(Path(path).read_text())
