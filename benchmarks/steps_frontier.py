@@ -163,19 +163,22 @@ def short_name(family: str) -> str:
     return {"ANN (LeRobot diffusion)": "ANN", "SDP + float refiner": "hybrid"}.get(family, "SDP")
 
 
-def rows(paths: list[Path]) -> list[dict]:
-    """One row per point: energy, and coverage and success as means, with their range over the
-    scores behind them (one per policy and env seed). A policy that records its ``lerobot-train``
-    steps and seed (``training``) is one training seed of the point of its family, widths and
-    steps at each sampler: the mean over its env seeds, then over the training seeds. Any other
-    policy, and each point of a ``benchmarks.research.hybrid_screen`` record, is a point of its own."""
+def seed_groups(paths: list[Path], trained_only: bool = False) -> dict:
+    """The scores in ``paths`` by point: a policy that records its ``lerobot-train`` steps and seed
+    (``training``) is one training seed of the point (family, widths, steps, sampler, refiner);
+    any other policy (refused with ``trained_only``) is a point of its own per sampler, as is each
+    point of a ``benchmarks.research.hybrid_screen`` record. Each point maps its training seeds
+    (None: untrained) to the policy's path, energy and scores by env seed; two records of one
+    policy pool their env seeds, and a second policy of the same seed is refused."""
     groups = {}
     for path in paths:
         record = json.loads(Path(path).read_text())
         points = []
         for entry in record.get("policies", []):
+            train = entry.get("training")
+            if train is None and trained_only:
+                raise SystemExit(f"{path}: {entry['name']!r} records no lerobot-train steps and seed")
             for sampler, point in entry["samplers"].items():
-                train = entry.get("training")
                 # a refiner's MACs name its widths; a hybrid at refiner_steps=0 is SDP alone
                 refiner = point.get("refiner_steps") or None
                 if refiner:
@@ -188,7 +191,7 @@ def rows(paths: list[Path]) -> list[dict]:
                 points.append((key, train["seed"] if train else None, entry["path"], point))
         points += [((p["name"],), None, None, p) for p in record.get("points", [])]
         for key, seed, policy, point in points:
-            group = groups.setdefault(key, {"point": point, "seeds": {}})
+            group = groups.setdefault(key, {"family": point["family"], "seeds": {}})
             cell = group["seeds"].setdefault(
                 seed, {"path": policy, "runs": {}, "energy": point["energy_uJ_per_chunk"]}
             )
@@ -199,25 +202,40 @@ def rows(paths: list[Path]) -> list[dict]:
                 )
             for env_seed, run in point.get("closed_loop", {}).items():  # one policy's env seeds, pooled
                 cell["runs"].setdefault(env_seed, run)
+    for group in groups.values():
+        group["seeds"] = {seed: cell for seed, cell in group["seeds"].items() if cell["runs"]}
+    return {key: group for key, group in groups.items() if group["seeds"]}
+
+
+def mean_energy(cells) -> dict:
+    """The mean energy per chunk of ``cells`` at each pricing: a spiking policy's firing rates, so
+    its energy, vary by seed."""
+    cells = list(cells)
+    return {preset: sum(c["energy"][preset] for c in cells) / len(cells) for preset in cells[0]["energy"]}
+
+
+def seed_mean(cell: dict, metric: str) -> float:
+    return sum(r[metric] for r in cell["runs"].values()) / len(cell["runs"])
+
+
+def rows(paths: list[Path]) -> list[dict]:
+    """One row per point of :func:`seed_groups`: energy, and coverage and success as the mean over
+    each training seed's env seeds, then over the training seeds, with their range over every
+    score behind them (one per policy and env seed)."""
     out = []
-    for key, group in groups.items():
-        seeds = {seed: cell for seed, cell in group["seeds"].items() if cell["runs"]}
-        if not seeds:
-            continue
-        trained = len(key) > 1
+    for key, group in seed_groups(paths).items():
+        seeds = group["seeds"]
+        trained = None not in seeds
         row = {
             "name": f"{short_name(key[0])} ({','.join(map(str, key[1]))}) {key[3]}" if trained else key[0],
-            "family": group["point"]["family"],
-            "energy_uJ_per_chunk": {  # a spiking policy's firing rates, so its energy, vary by seed
-                preset: sum(c["energy"][preset] for c in seeds.values()) / len(seeds)
-                for preset in group["point"]["energy_uJ_per_chunk"]
-            },
+            "family": group["family"],
+            "energy_uJ_per_chunk": mean_energy(seeds.values()),
             "train_seeds": sorted(seeds) if trained else None,
             "env_seeds": sorted({e for cell in seeds.values() for e in cell["runs"]}),
             "closed_loop_episodes": sum(r["n_episodes"] for c in seeds.values() for r in c["runs"].values()),
         }
         for metric in ("coverage", "success"):
-            per_seed = [sum(r[metric] for r in c["runs"].values()) / len(c["runs"]) for c in seeds.values()]
+            per_seed = [seed_mean(c, metric) for c in seeds.values()]
             scores = [r[metric] for c in seeds.values() for r in c["runs"].values()]
             row[metric] = sum(per_seed) / len(per_seed)
             row[f"{metric}_range"] = [min(scores), max(scores)]
@@ -228,39 +246,28 @@ def rows(paths: list[Path]) -> list[dict]:
 def trend(paths: list[Path], sampler: str) -> list[dict]:
     """One row per (family, widths, training steps) at ``sampler``: each training seed's coverage
     and success (mean over its env seeds), and their mean and range over training seeds."""
-    groups = {}
-    for path in paths:
-        for entry in json.loads(Path(path).read_text()).get("policies", []):
-            point = entry["samplers"].get(sampler)
-            if not point or not point.get("closed_loop"):
-                continue
-            train = entry.get("training")
-            if train is None:
-                raise SystemExit(f"{path}: {entry['name']!r} records no lerobot-train steps and seed")
-            key = (point["family"], tuple(point["down_dims"]), train["steps"])
-            group = groups.setdefault(key, {"energy": point["energy_uJ_per_chunk"], "seeds": {}})
-            if train["seed"] in group["seeds"]:
-                raise SystemExit(
-                    f"{path}: {entry['name']!r}: a second {key} policy of training seed {train['seed']}"
-                )
-            runs = list(point["closed_loop"].values())
-            group["seeds"][train["seed"]] = {
-                "coverage": sum(r["coverage"] for r in runs) / len(runs),
-                "success": sum(r["success"] for r in runs) / len(runs),
-                "episodes": sum(r["n_episodes"] for r in runs),
-                "env_seeds": sorted(point["closed_loop"]),
+    groups = seed_groups(paths, trained_only=True)
+    out = []
+    for key in sorted((k for k in groups if len(k) > 1 and k[3] == sampler), key=lambda k: k[:3]):
+        fam, widths, steps = key[:3]
+        cells = groups[key]["seeds"]
+        seeds = {
+            seed: {
+                "coverage": seed_mean(c, "coverage"),
+                "success": seed_mean(c, "success"),
+                "episodes": sum(r["n_episodes"] for r in c["runs"].values()),
+                "env_seeds": sorted(c["runs"]),
             }
-    rows = []
-    for (fam, widths, steps), group in sorted(groups.items()):
-        seeds = group["seeds"]
+            for seed, c in cells.items()
+        }
         row = {"family": fam, "down_dims": list(widths), "train_steps": steps, "train_seeds": seeds}
         for metric in ("coverage", "success"):
             values = [s[metric] for s in seeds.values()]
             row[metric] = sum(values) / len(values)
             row[f"{metric}_range"] = [min(values), max(values)]
-        row["energy_uJ_per_chunk"] = group["energy"]
-        rows.append(row)
-    return rows
+        row["energy_uJ_per_chunk"] = mean_energy(cells.values())
+        out.append(row)
+    return out
 
 
 def plot_trend(rows: list[dict], path: Path, sampler: str) -> None:
