@@ -87,6 +87,8 @@ def price(
     preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(path))
     batch = load_batches(policy, preprocessor, repo_id, root, 1, samples, seed=0)[0]
     energy = frontier.policy_energy(policy, policy.config, batch, steps)
+    if energy.get("refiner_steps"):
+        energy["refiner_down_dims"] = list(policy.config.refiner_down_dims)
     return {"family": family(policy), "down_dims": list(policy.config.down_dims), **energy}
 
 
@@ -163,10 +165,20 @@ def short_name(family: str) -> str:
     return {"ANN (LeRobot diffusion)": "ANN", "SDP + float refiner": "hybrid"}.get(family, "SDP")
 
 
+def point_name(key: tuple) -> str:
+    """A point of :func:`seed_groups` by family, widths and sampler; a hybrid's refiner as
+    ``+(its widths)x(its steps)``: "hybrid (64,128,256)+(16,32,64)x2 DDIM-4"."""
+    family, widths, _, sampler, refiner = key
+    name = f"{short_name(family)} ({','.join(map(str, widths))})"
+    if refiner:
+        name += f"+({','.join(map(str, refiner[1]))})x{refiner[0]}"
+    return f"{name} {sampler}"
+
+
 def seed_groups(paths: list[Path], trained_only: bool = False) -> dict:
     """The scores in ``paths`` by point: a policy that records its ``lerobot-train`` steps and seed
-    (``training``) is one training seed of the point (family, widths, steps, sampler, refiner);
-    any other policy (refused with ``trained_only``) is a point of its own per sampler, as is each
+    (``training``) is one training seed of the point (family, widths, steps, sampler, and a hybrid's
+    refiner steps and widths); any other policy (refused with ``trained_only``) is a point of its own per sampler, as is each
     point of a ``benchmarks.research.hybrid_screen`` record. Each point maps its training seeds
     (None: untrained) to the policy's path, energy and scores by env seed; two records of one
     policy pool their env seeds, and a second policy of the same seed is refused."""
@@ -179,10 +191,9 @@ def seed_groups(paths: list[Path], trained_only: bool = False) -> dict:
             if train is None and trained_only:
                 raise SystemExit(f"{path}: {entry['name']!r} records no lerobot-train steps and seed")
             for sampler, point in entry["samplers"].items():
-                # a refiner's MACs name its widths; a hybrid at refiner_steps=0 is SDP alone
-                refiner = point.get("refiner_steps") or None
+                refiner = point.get("refiner_steps") or None  # a hybrid at refiner_steps=0 is SDP alone
                 if refiner:
-                    refiner = (refiner, point["refiner_macs_per_chunk"])
+                    refiner = (refiner, tuple(point["refiner_down_dims"]))
                 key = (
                     (point["family"], tuple(point["down_dims"]), train["steps"], sampler, refiner)
                     if train
@@ -227,7 +238,7 @@ def rows(paths: list[Path]) -> list[dict]:
         seeds = group["seeds"]
         trained = None not in seeds
         row = {
-            "name": f"{short_name(key[0])} ({','.join(map(str, key[1]))}) {key[3]}" if trained else key[0],
+            "name": point_name(key) if trained else key[0],
             "family": group["family"],
             "energy_uJ_per_chunk": mean_energy(seeds.values()),
             "train_seeds": sorted(seeds) if trained else None,

@@ -1,5 +1,7 @@
 """The hybrid: a float LeRobot U-Net (``refiner_path``) denoises the last ``refiner_steps`` steps."""
 
+from pathlib import Path
+
 import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
@@ -104,6 +106,29 @@ def test_the_refiner_is_frozen_never_trained_and_not_optimized(tmp_path):
     policy.train()
     policy.forward(pusht_batch())[0].backward()
     assert calls == [] and all(p.grad is None for p in policy.refiner.parameters())
+
+
+def test_a_refiner_is_swapped_into_a_trained_hybrid_without_touching_its_sdp(tmp_path):
+    from benchmarks.research.swap_refiner import swap_refiner
+
+    policy = _policy(refiner_path=_save_refiner(tmp_path / "ann"), refiner_steps=1)
+    policy.save_pretrained(tmp_path / "hybrid")
+    other = _save_refiner(tmp_path / "ann8", seed=2, down_dims=(8, 16, 32))
+    swap_refiner(tmp_path / "hybrid", Path(other), tmp_path / "swapped", refiner_steps=1)
+    (tmp_path / "ann8" / "model.safetensors").unlink()  # the new checkpoint carries its refiner
+    swapped = SpikingDiffusionPolicy.from_pretrained(tmp_path / "swapped")
+    assert (
+        swapped.config.refiner_down_dims == (8, 16, 32)
+        and swapped.config.init_from == policy.config.init_from
+    )
+    for key, value in policy.spiking_unet.state_dict().items():
+        assert torch.equal(swapped.spiking_unet.state_dict()[key], value), key
+    swapped.config.refiner_steps = policy.config.refiner_steps = 0  # SDP alone: the same chunk
+    assert torch.equal(_chunk(swapped), _chunk(policy))
+    swapped.config.refiner_steps = policy.config.refiner_steps = 1
+    assert not torch.allclose(_chunk(swapped), _chunk(policy))  # another refiner at the last step
+    with pytest.raises(FileExistsError, match="swapped exists"):
+        swap_refiner(tmp_path / "hybrid", Path(other), tmp_path / "swapped")
 
 
 @pytest.mark.parametrize(
