@@ -344,7 +344,8 @@ def plot(
     chunk at each pricing (columns; ``pricing``: a subset of :data:`PRICING`); ``sampler`` names
     the chunk's denoising steps on the axes.
 
-    Each family's Pareto frontier is drawn as a line and its points are labelled; the points
+    Each family's Pareto frontier is drawn as a line and its points are labelled (a row's
+    ``label``, else its name); the points
     off it are drawn faint and left unlabelled, so that the labels stay legible.
     """
     import matplotlib
@@ -376,7 +377,11 @@ def plot(
                     # points of one family often sit at one energy; SDP's sit by the ANN's: below them
                     offset = (4, (3 if fam.startswith("ANN") else -11) - 8 * (i % 2))
                     ax.annotate(
-                        label(r["name"]), (x, y), fontsize=6, xytext=offset, textcoords="offset points"
+                        r.get("label") or label(r["name"]),
+                        (x, y),
+                        fontsize=6,
+                        xytext=offset,
+                        textcoords="offset points",
                     )
                 for r in members:  # points off the frontier stay unlabelled and faint: the table names them
                     x, y = r["energy_uJ_per_chunk"][preset], r[metric]

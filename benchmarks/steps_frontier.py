@@ -165,13 +165,18 @@ def short_name(family: str) -> str:
     return {"ANN (LeRobot diffusion)": "ANN", "SDP + float refiner": "hybrid"}.get(family, "SDP")
 
 
-def point_name(key: tuple) -> str:
-    """A point of :func:`seed_groups` by family, widths and sampler; a hybrid's refiner as
-    ``+(its widths)x(its steps)``: "hybrid (64,128,256)+(16,32,64)x2 DDIM-4"."""
+def point_name(key: tuple, short: bool = False) -> str:
+    """A point of :func:`seed_groups` by family, widths and sampler, a hybrid's refiner as
+    ``+(its widths)x(its steps)``: "hybrid (64,128,256)+(16,32,64)x2 DDIM-4"; ``short``, for a
+    figure's labels, names each U-Net by its first width: "hybrid 64+16x2 DDIM-4"."""
     family, widths, _, sampler, refiner = key
-    name = f"{short_name(family)} ({','.join(map(str, widths))})"
+
+    def unet(dims):
+        return str(dims[0]) if short else f"({','.join(map(str, dims))})"
+
+    name = f"{short_name(family)} {unet(widths)}"
     if refiner:
-        name += f"+({','.join(map(str, refiner[1]))})x{refiner[0]}"
+        name += f"+{unet(refiner[1])}x{refiner[0]}"
     return f"{name} {sampler}"
 
 
@@ -239,6 +244,7 @@ def rows(paths: list[Path]) -> list[dict]:
         trained = None not in seeds
         row = {
             "name": point_name(key) if trained else key[0],
+            "label": point_name(key, short=True) if trained else None,
             "family": group["family"],
             "energy_uJ_per_chunk": mean_energy(seeds.values()),
             "train_seeds": sorted(seeds) if trained else None,
