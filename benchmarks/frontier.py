@@ -345,8 +345,8 @@ def plot(
     the chunk's denoising steps on the axes.
 
     Each family's Pareto frontier is drawn as a line and its points are labelled (a row's
-    ``label``, else its name); the points
-    off it are drawn faint and left unlabelled, so that the labels stay legible.
+    ``label``, else its name); the points off it are drawn faint and left unlabelled, so that
+    the labels stay legible.
     """
     import matplotlib
     import matplotlib.ticker

@@ -182,9 +182,10 @@ def point_name(key: tuple, short: bool = False) -> str:
 
 def seed_groups(paths: list[Path], trained_only: bool = False) -> dict:
     """The scores in ``paths`` by point: a policy that records its ``lerobot-train`` steps and seed
-    (``training``) is one training seed of the point (family, widths, steps, sampler, and a hybrid's
-    refiner steps and widths); any other policy (refused with ``trained_only``) is a point of its own per sampler, as is each
-    point of a ``benchmarks.research.hybrid_screen`` record. Each point maps its training seeds
+    (``training``) is one training seed of the point (family, widths, steps, sampler, and a
+    hybrid's refiner steps and widths); any other policy (refused with ``trained_only``) is a
+    point of its own per sampler, as is each point of a ``benchmarks.research.hybrid_screen``
+    record. Each point maps its training seeds
     (None: untrained) to the policy's path, energy and scores by env seed; two records of one
     policy pool their env seeds, and a second policy of the same seed is refused."""
     groups = {}

@@ -111,16 +111,15 @@ def test_the_refiner_is_frozen_never_trained_and_not_optimized(tmp_path):
 def test_a_refiner_is_swapped_into_a_trained_hybrid_without_touching_its_sdp(tmp_path):
     from benchmarks.research.swap_refiner import swap_refiner
 
-    policy = _policy(refiner_path=_save_refiner(tmp_path / "ann"), refiner_steps=1)
+    warm = save_ann(tmp_path / "warm", **fits_sdp())
+    policy = _policy(refiner_path=_save_refiner(tmp_path / "ann"), refiner_steps=1, init_from=warm)
     policy.save_pretrained(tmp_path / "hybrid")
+    (tmp_path / "warm" / "model.safetensors").unlink()  # the trained weights are kept, not warm-started again
     other = _save_refiner(tmp_path / "ann8", seed=2, down_dims=(8, 16, 32))
     swap_refiner(tmp_path / "hybrid", Path(other), tmp_path / "swapped", refiner_steps=1)
     (tmp_path / "ann8" / "model.safetensors").unlink()  # the new checkpoint carries its refiner
     swapped = SpikingDiffusionPolicy.from_pretrained(tmp_path / "swapped")
-    assert (
-        swapped.config.refiner_down_dims == (8, 16, 32)
-        and swapped.config.init_from == policy.config.init_from
-    )
+    assert swapped.config.refiner_down_dims == (8, 16, 32) and swapped.config.init_from == warm
     for key, value in policy.spiking_unet.state_dict().items():
         assert torch.equal(swapped.spiking_unet.state_dict()[key], value), key
     swapped.config.refiner_steps = policy.config.refiner_steps = 0  # SDP alone: the same chunk
