@@ -12,8 +12,9 @@ Five stages, each a LeRobot tool or this package's, each skipped when its result
    (``teacher_path``), a spike budget (``spike_rate_weight``, ``spike_rate_target``), and the
    narrower ANN as its float refiner for the last ``refiner_steps`` (2) denoising steps
    (``refiner_path``): a hybrid. ``--refiner_down_dims=none`` trains SDP alone, a pure SNN;
-3. ``lerobot-eval`` both, with their own sampler (DDIM-10 by default);
-4. ``lerobot-sdp-energy`` on SDP, which also prices the ANN U-Net of the same widths;
+3. ``lerobot-eval`` both, with their own sampler (by default DDIM-10 for the ANN, DDIM-4 for SDP);
+4. ``lerobot-sdp-energy`` on SDP, which also prices the ANN U-Net of the same widths (at the
+   ANN's own sampler in the comparison);
 5. one comparison table (``comparison.md``, ``comparison.json``) and figure (``comparison.png``).
 
 Interrupted, the same command resumes: a training run from its last checkpoint, an evaluation or
@@ -36,8 +37,16 @@ from dataclasses import fields
 from pathlib import Path
 
 # The measured recipe (docs/frontier.md): the full-width ANN as warm start and teacher, and a
-# spike budget that costs nothing measurable at 3000 steps.
-SDP_RECIPE = {"teacher_weight": 1.0, "spike_rate_weight": 0.5, "spike_rate_target": 0.13}
+# spike budget that costs nothing measurable at 3000 steps. SDP samples with 4 DDIM steps: over
+# three training seeds at 3000 and at 10,000 steps its hybrid scores as at 10 within the seeds'
+# spread, at 68-72% of the energy (docs/steps_frontier.md); the ANN keeps the recipe's 10. A
+# field the user names for both runs (``--policy.<field>``) is theirs, not the recipe's.
+SDP_RECIPE = {
+    "teacher_weight": 1.0,
+    "spike_rate_weight": 0.5,
+    "spike_rate_target": 0.13,
+    "num_inference_steps": 4,
+}
 
 # cpu and quick run one data-loader worker beside one torch thread: on 2 cores, two threads and
 # the worker run slower (the results' training scripts do the same)
@@ -107,6 +116,21 @@ def refiner_widths(widths: str, ann: Path) -> str:
             f"`n_groups`={config['n_groups']} does not divide; name the widths, e.g. --refiner_down_dims=[32,64,128]"
         )
     return json.dumps(half).replace(" ", "")
+
+
+def sdp_recipe_flags(routes: dict[str, list[str]]) -> list[str]:
+    """:data:`SDP_RECIPE` as SDP's ``--policy.*`` flags, less the fields ``routes`` name for
+    SDP's run (``--policy.<field>`` for both runs or ``--sdp.<field>``)."""
+    named = {flag.split("=", 1)[0] for flag in routes["train"] + routes["sdp"]}
+    return [f"--policy.{k}={v}" for k, v in SDP_RECIPE.items() if f"--policy.{k}" not in named]
+
+
+def ann_chunk_uJ(energy: dict, steps: int) -> float:
+    """The same-width ANN's energy per chunk at its own ``steps`` denoising steps, at the report's
+    pricing, from SDP's energy report (``energy.json``), which prices it at SDP's steps."""
+    ann = energy["whole_policy_per_chunk_uJ"][energy["preset"]]["ANN"]
+    sdp_steps = energy["totals"]["per_action_chunk"]["num_inference_steps"]
+    return ann["total"] + ann["denoiser"] * (steps / sdp_steps - 1)
 
 
 def route_flags(extra: list[str]) -> dict[str, list[str]]:
@@ -319,13 +343,14 @@ def compare(out: Path) -> dict:
             "n_episodes": overall["n_episodes"],
             "sampler": f"{config['noise_scheduler_type']}-{steps}",
             "down_dims": config["down_dims"],
-            "energy_per_chunk_uJ": chunk["energy_snn_uJ" if policy == "sdp" else "energy_ann_uJ"],
+            "energy_per_chunk_uJ": chunk["energy_snn_uJ"] if policy == "sdp" else ann_chunk_uJ(energy, steps),
             "train_s": times.get(f"train_{policy}"),
         }
     result = {
         "policies": rows,
         "energy_preset": energy["preset"],
-        "energy_reduction_pct": chunk["reduction_pct"],
+        "energy_reduction_pct": 100
+        * (1 - rows["sdp"]["energy_per_chunk_uJ"] / rows["ann"]["energy_per_chunk_uJ"]),
         "coverage_ratio": rows["sdp"]["coverage"] / rows["ann"]["coverage"]
         if rows["ann"]["coverage"]
         else None,
@@ -351,7 +376,8 @@ def compare(out: Path) -> dict:
         )
     lines.append(
         f"\n{rows['sdp']['n_episodes']} episodes each. SDP: {result['coverage_ratio']:.2f}x the ANN's coverage "
-        f"at {chunk['reduction_pct']:.1f}% less energy per chunk (arithmetic only, 45 nm).\n"
+        f"at {result['energy_reduction_pct']:.1f}% less energy per chunk, each at its own sampler "
+        "(arithmetic only, 45 nm).\n"
     )
     (out / "comparison.md").write_text("\n".join(lines))
     plot_comparison(rows, energy["preset"], out / "comparison.png")
@@ -470,7 +496,7 @@ def run(argv: list[str] | None = None) -> dict:
     recipe = Recipe(args, routes)
     recipe.train("ann", out / "ann_recipe.json", routes["ann"], "[1/5]")
     ann = finished_checkpoint(out / "ann")
-    sdp_flags = [f"--policy.{k}={v}" for k, v in SDP_RECIPE.items()]
+    sdp_flags = sdp_recipe_flags(routes)
     sdp_flags += [f"--policy.init_from={ann}", f"--policy.teacher_path={ann}"]
     begun = out / "sdp" / "checkpoints" / "last" / "pretrained_model" / "config.json"
     if (

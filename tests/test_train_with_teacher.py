@@ -9,7 +9,14 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_sdp.train_with_teacher import ann_recipe, main, parse_args, refiner_widths, route_flags
+from lerobot_sdp.train_with_teacher import (
+    ann_recipe,
+    main,
+    parse_args,
+    refiner_widths,
+    route_flags,
+    sdp_recipe_flags,
+)
 
 from .conftest import make_tiny_pusht_dataset
 
@@ -25,7 +32,6 @@ TINY = [
     "--dataset.episodes=[0,1]",
     "--policy.down_dims=[16,32,64]",
     "--policy.diffusion_step_embed_dim=16",
-    "--policy.num_inference_steps=2",
     "--env.episode_length=8",
     "--eval_episodes=1",
 ]
@@ -49,20 +55,30 @@ def _recipe(data: Path, out: Path, *extra: str) -> str:
 
 @pytest.mark.slow
 def test_one_command_trains_both_evaluates_both_and_resumes(tmp_path):
-    """The default is the hybrid: the refiner at half the ANN's (16, 32, 64) is trained too."""
+    """The default is the hybrid: the refiner at half the ANN's (16, 32, 64) is trained too. SDP
+    samples with the recipe's 4 DDIM steps and the ANN with its 10, each priced at its own."""
     data = make_tiny_pusht_dataset(tmp_path / "tiny")
     out = tmp_path / "recipe"
     hybrid = ["--sdp.refiner_steps=1"]
     log = _recipe(data, out, *hybrid)
     result = json.loads((out / "comparison.json").read_text())
     ann, sdp = result["policies"]["ann"], result["policies"]["sdp"]
-    for row in (ann, sdp):
-        assert 0 <= row["coverage"] <= 1 and row["n_episodes"] == 1 and row["sampler"] == "DDIM-2"
-    assert sdp["energy_per_chunk_uJ"] < ann["energy_per_chunk_uJ"]
+    for row, sampler in ((ann, "DDIM-10"), (sdp, "DDIM-4")):
+        assert 0 <= row["coverage"] <= 1 and row["n_episodes"] == 1 and row["sampler"] == sampler
+    report = json.loads((out / "sdp.energy" / "energy.json").read_text())["totals"]
+    assert report["per_action_chunk"]["num_inference_steps"] == 4
+    ann_at_10 = (
+        10 * report["per_denoising_step"]["energy_ann_uJ"] + report["per_action_chunk"]["condition_ann_uJ"]
+    )
+    assert ann["energy_per_chunk_uJ"] == pytest.approx(ann_at_10)
+    assert sdp["energy_per_chunk_uJ"] == pytest.approx(report["per_action_chunk"]["energy_snn_uJ"])
+    assert result["energy_reduction_pct"] == pytest.approx(
+        100 * (1 - sdp["energy_per_chunk_uJ"] / ann["energy_per_chunk_uJ"])
+    )
     assert "lerobot-sdp-train-with-teacher" in result["provenance"]["command"]
     assert (out / "comparison.png").read_bytes()[:4] == b"\x89PNG"
     assert (
-        "| SDP (warm start, ANN teacher, spike budget) + ANN (8, 16, 32) for the last 1 steps | (16, 32, 64) | DDIM-2 |"
+        "| SDP (warm start, ANN teacher, spike budget) + ANN (8, 16, 32) for the last 1 steps | (16, 32, 64) | DDIM-4 |"
         in (out / "comparison.md").read_text()
     )
     # SDP was trained by lerobot-train from the ANN that lerobot-train trained first
@@ -131,6 +147,16 @@ def test_flags_go_to_the_tool_they_name():
         "ann": ["--policy.optimizer_lr=1e-4"],
         "eval": ["--env.episode_length=50", "--eval.batch_size=5"],
     }
+
+
+def test_the_recipe_gives_sdp_four_ddim_steps_unless_a_flag_names_them():
+    assert "--policy.num_inference_steps=4" in sdp_recipe_flags(route_flags([]))
+    for flag in ("--policy.num_inference_steps=10", "--sdp.num_inference_steps=10"):
+        flags = sdp_recipe_flags(route_flags([flag, "--policy.spike_rate_target=0.2"]))
+        assert not any(
+            f.startswith(("--policy.num_inference_steps=", "--policy.spike_rate_target=")) for f in flags
+        )
+        assert "--policy.teacher_weight=1.0" in flags
 
 
 def test_a_dataset_root_that_is_not_there_is_named_before_anything_runs(tmp_path, capsys):
