@@ -10,8 +10,8 @@
 #   DATASET_ROOT=~/data/pusht_image OUT=~/runs/image STEPS=1500 bash benchmarks/train_pusht_image_cpu_budget.sh
 #
 # RUNS picks runs by name ("sdp ann"; also sdp_spiking_encoder), SEED (1000) the training seed,
-# TRAIN_ARGS extra lerobot-train arguments for every run. Convert the dataset first:
-# lerobot-sdp-convert-pusht ZARR --images --repo-id local/pusht_image --root "$DATASET_ROOT".
+# THREADS (1) the torch threads per run, TRAIN_ARGS extra lerobot-train arguments for every run.
+# Convert the dataset first: lerobot-sdp-convert-pusht ZARR --images --repo-id local/pusht_image --root "$DATASET_ROOT".
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 : "${DATASET_ROOT:?set DATASET_ROOT to a converted Push-T image dataset (--images)}"
@@ -21,7 +21,8 @@ BATCH=${BATCH:-32}
 SEED=${SEED:-1000}
 EVAL_EPISODES=${EVAL_EPISODES:-100}
 EVAL_SEEDS=${EVAL_SEEDS:-1000 2000}
-export HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+THREADS=${THREADS:-1}
+export HF_HUB_OFFLINE=1 OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
 declare -A RECIPE=(
   [sdp]="sdp_pusht_image.json"
   [ann]="diffusion_pusht_image.json"
