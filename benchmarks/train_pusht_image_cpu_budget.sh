@@ -11,7 +11,8 @@
 #
 # RUNS picks runs by name ("sdp ann"; also sdp_spiking_encoder), SEED (1000) the training seed,
 # THREADS (1) the torch threads per run, TRAIN_ARGS extra lerobot-train arguments for every run.
-# Convert the dataset first: lerobot-sdp-convert-pusht ZARR --images --repo-id local/pusht_image --root "$DATASET_ROOT".
+# Convert the dataset first:
+# lerobot-sdp-convert-pusht ZARR --images --repo-id local/pusht_image --root "$DATASET_ROOT".
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 : "${DATASET_ROOT:?set DATASET_ROOT to a converted Push-T image dataset (--images)}"
