@@ -124,8 +124,9 @@ class SpikingDiffusionConfig(DiffusionConfig):
         teacher_weight: weight of the teacher's term (> 0).
         init_from: a LeRobot ``diffusion`` checkpoint that fits as ``teacher_path`` does (it may be
             the same one) whose weights start a new SDP wherever a layer has a counterpart of the
-            same shape (:func:`lerobot_sdp.teacher.warm_start`). Read only when the policy is built
-            from its config, never by ``from_pretrained``: resuming and evaluating do not need it.
+            same shape (:func:`lerobot_sdp.teacher.warm_start`); an image ANN's ResNet-18 seeds the
+            spiking ResNet-18 too. Read only when the policy is built from its config, never by
+            ``from_pretrained``: resuming and evaluating do not need it.
             None: SDP's own initialisation. Not in the paper.
         refiner_path: a LeRobot ``diffusion`` checkpoint that fits as ``teacher_path`` does, with
             the same ``kernel_size``, ``n_groups``, ``diffusion_step_embed_dim`` and FiLM mode, of

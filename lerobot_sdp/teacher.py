@@ -17,7 +17,8 @@ GroupNorms, FiLM maps and step MLP. The ANN's first conv, which reads the action
 temporal encoding block; its last 1x1 conv seeds the decoding block's. What has no counterpart
 (the first residual block's first conv, the GroupNorms after the residual and the down- and
 upsampling convs, the LIF thresholds, the decoder's timestep weights and condition skip) keeps
-its own initialisation.
+its own initialisation. With ``vision_backbone="spiking_resnet18"``, the ANN's float ResNet-18
+(GroupNorm) seeds every conv and GroupNorm of the spiking one, which has the same layout.
 
 With ``refiner_path`` set, that checkpoint's U-Net, of any width, becomes a frozen part of the
 policy (:func:`load_refiner`, :func:`build_refiner`) that denoises the last ``refiner_steps``
@@ -33,6 +34,8 @@ import torch
 from huggingface_hub.errors import HFValidationError
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d, DiffusionPolicy
+
+from lerobot_sdp.spiking_resnet import SPIKING_BACKBONES
 
 # Fields whose values must agree for the teacher's output to be a target for the student's.
 MATCHING_FIELDS = (
@@ -134,27 +137,51 @@ ANN_TO_SDP_KEYS = (
 )
 
 
-def sdp_key(ann_key: str) -> str:
-    """The name in SDP's ``diffusion`` state dict that the ANN's tensor ``ann_key`` maps to."""
+# LeRobot's ResNet-18 backbone is torchvision's children in a Sequential (0 conv1, 1 bn1 as a
+# GroupNorm, 4-7 layer1-4 of two BasicBlocks each); SpikingResNet18 names them conv1, norm1 and
+# blocks 0-7, with the same shapes.
+_RESNET_BLOCK = re.compile(
+    r"^(rgb_encoder(?:\.\d+)?\.backbone)\.([4-7])\.([01])\.(conv[12]|bn[12]|downsample)\."
+)
+_RESNET_STEM = re.compile(r"^(rgb_encoder(?:\.\d+)?\.backbone)\.([01])\.")
+_SPIKING_BLOCK_PART = {"bn1": "norm1", "bn2": "norm2", "downsample": "shortcut"}  # convs keep their names
+
+
+def sdp_key(ann_key: str, spiking_backbone: bool = False) -> str:
+    """The name in SDP's ``diffusion`` state dict that the ANN's tensor ``ann_key`` maps to; with
+    ``spiking_backbone``, LeRobot's ResNet-18 tensors map onto
+    :class:`~lerobot_sdp.spiking_resnet.SpikingResNet18`'s."""
     for pattern, replacement in ANN_TO_SDP_KEYS:
         ann_key = re.sub(pattern, replacement, ann_key)
+    if spiking_backbone:
+        ann_key = _RESNET_STEM.sub(lambda m: f"{m[1]}.{('conv1', 'norm1')[int(m[2])]}.", ann_key)
+        ann_key = _RESNET_BLOCK.sub(
+            lambda m: (
+                f"{m[1]}.blocks.{2 * (int(m[2]) - 4) + int(m[3])}.{_SPIKING_BLOCK_PART.get(m[4], m[4])}."
+            ),
+            ann_key,
+        )
     return ann_key
 
 
 def warm_start(policy, path: str) -> list[str]:
     """Copy the weights of the LeRobot ``diffusion`` checkpoint at ``path`` (``init_from``) into
-    ``policy``'s diffusion model wherever they have a counterpart (:data:`ANN_TO_SDP_KEYS`; the
-    observation encoders are LeRobot's in both); the names copied, in SDP's naming.
+    ``policy``'s diffusion model wherever they have a counterpart (:func:`sdp_key`; an image
+    encoder is LeRobot's in both, or its ResNet-18 seeds SDP's spiking one); the names copied, in
+    SDP's naming.
 
     A counterpart of another shape means another architecture (``down_dims``, ``kernel_size``,
     observation features): refused, naming the tensors, rather than started half-copied.
     """
     ann = load_ann(path, policy.config, torch.device("cpu"), field="init_from")
     target = policy.diffusion.state_dict()
-    copies, misfits = {}, []
+    spiking_backbone = policy.config.vision_backbone in SPIKING_BACKBONES
+    copies, misfits, orphans = {}, [], []
     for ann_key, value in ann.diffusion.state_dict().items():
-        key = sdp_key(ann_key)
+        key = sdp_key(ann_key, spiking_backbone)
         if key not in target:
+            if spiking_backbone and ".backbone." in key:
+                orphans.append(ann_key)
             continue
         if target[key].shape != value.shape:
             misfits.append(f"{ann_key} {tuple(value.shape)} -> {key} {tuple(target[key].shape)}")
@@ -165,6 +192,12 @@ def warm_start(policy, path: str) -> list[str]:
             f"`init_from` {path!r}: its U-Net is not this SDP's (compare down_dims, kernel_size and the "
             f"observation features; the ANN has {list(ann.config.down_dims)}, SDP {list(policy.config.down_dims)}); "
             f"{len(misfits)} tensors differ in shape:\n  " + "\n  ".join(misfits[:20])
+        )
+    if orphans:  # a BatchNorm's running statistics: a GroupNorm's affine weights would not mean the same
+        raise ValueError(
+            f"`init_from` {path!r}: {len(orphans)} tensors of its ResNet-18 have no counterpart in the "
+            f"spiking ResNet-18, whose norms are GroupNorms (train the ANN with use_group_norm=true, as "
+            f"configs/diffusion_pusht_image.json does): {', '.join(orphans[:4])}, ..."
         )
     with torch.no_grad():
         for key, value in copies.items():

@@ -11,7 +11,7 @@ from lerobot_sdp.energy import OperationCounter, measure_energy
 from lerobot_sdp.spiking import LIFNode
 from lerobot_sdp.spiking_resnet import SpikingResNet18
 
-from .conftest import small_config
+from .conftest import fits_sdp, save_ann, small_config
 
 IMAGE = {
     "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
@@ -101,6 +101,54 @@ def test_an_image_sdp_with_the_spiking_encoder_acts_trains_and_round_trips(tmp_p
     assert backbone.lif1.m.grad.abs().sum() > 0  # the stem LIF's thresholds learn too
     groups = policy.get_optim_params()
     assert encoder_m <= {id(p) for p in groups[1]["params"]} and groups[1]["weight_decay"] == 0.0
+
+
+def test_init_from_an_image_ann_starts_the_spiking_encoder_from_its_resnet18(tmp_path):
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    from lerobot_sdp.teacher import sdp_key
+
+    image_ann = dict(input_features=dict(IMAGE), crop_shape=(64, 64), **fits_sdp())
+    save_ann(tmp_path / "ann", use_group_norm=True, **image_ann)
+    trained = DiffusionPolicy.from_pretrained(tmp_path / "ann")
+    with torch.no_grad():  # as if trained: no two GroupNorms alike
+        for p in trained.diffusion.rgb_encoder.parameters():
+            p.add_(torch.randn_like(p))
+    trained.save_pretrained(tmp_path / "ann")
+    ann = trained.diffusion.state_dict()
+    warm = _policy(vision_backbone="spiking_resnet18", init_from=str(tmp_path / "ann")).diffusion.state_dict()
+    plain = _policy(vision_backbone="spiking_resnet18").diffusion.state_dict()
+    resnet = {k: v for k, v in ann.items() if k.startswith("rgb_encoder.0.backbone.")}  # one camera
+    assert len(resnet) == 3 + 8 * 6 + 3 * 3  # the stem, 8 blocks, 3 shortcuts: weights and GroupNorms
+    # every tensor of the spiking ResNet-18 but its LIF thresholds comes from LeRobot's ResNet-18
+    spiking = {k for k in warm if k.startswith("rgb_encoder.0.backbone.") and not k.endswith(".m")}
+    assert {sdp_key(k, spiking_backbone=True) for k in resnet} == spiking
+    for key, value in resnet.items():
+        assert torch.equal(warm[sdp_key(key, spiking_backbone=True)], value), key
+    for ann_key, key in [
+        ("backbone.0.weight", "backbone.conv1.weight"),  # the stem
+        ("backbone.1.bias", "backbone.norm1.bias"),
+        ("backbone.5.0.downsample.0.weight", "backbone.blocks.2.shortcut.0.weight"),  # layer2's first block
+        ("backbone.7.1.bn2.weight", "backbone.blocks.7.norm2.weight"),  # layer4's last
+    ]:
+        assert torch.equal(warm[f"rgb_encoder.0.{key}"], ann[f"rgb_encoder.0.{ann_key}"]), key
+        assert not torch.equal(warm[f"rgb_encoder.0.{key}"], plain[f"rgb_encoder.0.{key}"]), key
+    # the keypoint head is LeRobot's in both; the thresholds are SDP's own
+    assert torch.equal(warm["rgb_encoder.0.out.weight"], ann["rgb_encoder.0.out.weight"])
+    lif = "rgb_encoder.0.backbone.blocks.0.lif1.m"
+    assert torch.equal(warm[lif], plain[lif])
+    # a float-encoder SDP keeps LeRobot's names; a shared encoder maps as one per camera does
+    assert sdp_key("rgb_encoder.backbone.4.0.bn1.weight") == "rgb_encoder.backbone.4.0.bn1.weight"
+    assert sdp_key("rgb_encoder.backbone.4.0.bn1.weight", spiking_backbone=True) == (
+        "rgb_encoder.backbone.blocks.0.norm1.weight"
+    )
+    # a BatchNorm ResNet's weights would mean something else under the encoder's GroupNorms
+    save_ann(tmp_path / "batchnorm", use_group_norm=False, **image_ann)
+    with pytest.raises(
+        ValueError, match=r"`init_from`.*60 tensors.*use_group_norm=true.*backbone\.1\.running_mean"
+    ):
+        _policy(vision_backbone="spiking_resnet18", init_from=str(tmp_path / "batchnorm"))
+    assert _policy(init_from=str(tmp_path / "batchnorm")).config.init_from  # a float encoder takes it
 
 
 def test_the_spiking_encoder_needs_no_pretrained_weights():
