@@ -148,7 +148,12 @@ def test_init_from_an_image_ann_starts_the_spiking_encoder_from_its_resnet18(tmp
         ValueError, match=r"`init_from`.*60 tensors.*use_group_norm=true.*backbone\.1\.running_mean"
     ):
         _policy(vision_backbone="spiking_resnet18", init_from=str(tmp_path / "batchnorm"))
-    assert _policy(init_from=str(tmp_path / "batchnorm")).config.init_from  # a float encoder takes it
+    float_warm = _policy(
+        init_from=str(tmp_path / "batchnorm")
+    ).diffusion.state_dict()  # a float encoder takes it
+    batchnorm = DiffusionPolicy.from_pretrained(tmp_path / "batchnorm").diffusion.state_dict()
+    stat = "rgb_encoder.0.backbone.1.running_mean"
+    assert torch.equal(float_warm[stat], batchnorm[stat])
 
 
 def test_the_spiking_encoder_needs_no_pretrained_weights():
