@@ -28,13 +28,14 @@ the same for 300 steps; ``paper``: the recipe's own, 200k steps at (256, 512, 10
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
 import time
 from dataclasses import fields
 from pathlib import Path
+
+from lerobot_sdp.provenance import provenance
 
 # The measured recipe (docs/frontier.md): the full-width ANN as warm start and teacher, and a
 # spike budget that costs nothing measurable at 3000 steps. SDP samples with 4 DDIM steps: over
@@ -304,27 +305,6 @@ class Recipe:
             f"--output-dir={out}",
         ]
         self.run(command, "energy.log", "energy")
-
-
-def provenance() -> dict:
-    """What made a result: the command, the package's commit where it runs from a checkout, the machine."""
-    import torch
-
-    here = Path(__file__).resolve().parents[1]
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = None
-    return {
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "commit": commit,
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        "cpu_count": os.cpu_count(),
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-    }
 
 
 def compare(out: Path) -> dict:

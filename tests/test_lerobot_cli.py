@@ -287,6 +287,8 @@ def test_energy_command_on_a_trained_checkpoint(trained):
     result = json.loads((report_dir / "energy.json").read_text())
     assert result["n_samples"] == 4 and result["totals"]["per_action_chunk"]["num_inference_steps"] == 2
     assert all(0 <= r["firing_rate"] <= 1 for r in result["snn_layers"] if r["kind"] == "spike")
+    assert result["provenance"]["command"].startswith("lerobot-sdp-energy --policy.path=")
+    assert "--n-batches=1" in result["provenance"]["command"] and result["provenance"]["cpu_count"] >= 1
     for name in ("firing_rates.png", "thresholds.png", "energy.png"):
         assert (report_dir / name).stat().st_size > 5000
 
@@ -312,6 +314,10 @@ def test_energy_report_is_reproducible_with_its_seed(trained):
     assert (
         reports[0]["totals"] == reports[1]["totals"]
         and reports[0]["totals"]["per_denoising_step"]["sops"] > 0
+    )
+    # called with its arguments, the record names them, not the calling process's
+    assert reports[0]["provenance"]["command"] == " ".join(
+        ["lerobot-sdp-energy", *args, f"--output-dir={tmp / 'energy_seed_0'}"]
     )
 
 

@@ -3,8 +3,8 @@
     lerobot-sdp-energy --policy.path=outputs/train/sdp/checkpoints/last/pretrained_model \\
         --dataset.repo_id=local/pusht_keypoints --dataset.root=~/data/pusht_keypoints --n-batches 2
 
-Prints the per-layer table and writes ``energy.json``, ``firing_rates.png``, ``thresholds.png``
-and ``energy.png`` to ``--output-dir``.
+Prints the per-layer table and writes ``energy.json`` (with the command, commit and machine that
+made it), ``firing_rates.png``, ``thresholds.png`` and ``energy.png`` to ``--output-dir``.
 """
 
 import argparse
@@ -16,6 +16,7 @@ from torch import Tensor
 
 from lerobot_sdp.energy.figures import save_figures
 from lerobot_sdp.energy.report import ENERGY_PRESETS_PJ, measure_energy
+from lerobot_sdp.provenance import provenance
 
 
 def load_batches(
@@ -90,7 +91,12 @@ def main(argv: list[str] | None = None) -> None:
     report = measure_energy(policy, batches, args.preset, args.e_ac_pj, args.e_mac_pj)
     print(report.table())
     args.output_dir.mkdir(parents=True, exist_ok=True)
-    result = {"policy_path": str(args.policy_path), "dataset": args.repo_id, **report.to_dict()}
+    result = {
+        "provenance": provenance("lerobot-sdp-energy", argv),
+        "policy_path": str(args.policy_path),
+        "dataset": args.repo_id,
+        **report.to_dict(),
+    }
     (args.output_dir / "energy.json").write_text(json.dumps(result, indent=2))
     figures = save_figures(report, args.output_dir)
     print(f"wrote {args.output_dir / 'energy.json'} and {', '.join(str(p) for p in figures)}")
